@@ -143,6 +143,47 @@ def test_small_variant_is_small():
     assert out["segm"].shape == (2, 9, 40, 40) and out["proto"].shape == (2, 80, 80, 32)
 
 
+def test_small_variant_anchors_fit_standing_people():
+    from semslam_plugins.yolact.box_utils import point_form
+
+    arch = make_arch("small", input_size=256)
+    m = Yolact(arch)
+    pri = m.priors_for([(32, 32), (16, 16), (8, 8), (4, 4), (2, 2)], torch.device("cpu"))
+    assert not torch.equal(pri[:, 2], pri[:, 3])  # true heights, not the official square quirk
+    square = Yolact(resnet50()).priors_for([(32, 32), (16, 16), (8, 8), (4, 4), (2, 2)], torch.device("cpu"))
+    # standing people, 1:3 in the 640x480 frame, at random places and sizes
+    rng = np.random.default_rng(0)
+    h = rng.uniform(0.2, 0.8, 200)
+    w = h * 480 / 640 / 3
+    cx, cy = rng.uniform(0.2, 0.8, 200), rng.uniform(0.4, 0.6, 200)
+    boxes = torch.tensor(np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1), dtype=torch.float32)
+    ours = (jaccard(boxes, point_form(pri)).max(1).values >= 0.5).float().mean()
+    official = (jaccard(boxes, point_form(square)).max(1).values >= 0.5).float().mean()
+    assert ours > 0.7, ours  # most people get real positives, not only the matcher's forced one
+    assert official < 0.1, official  # why the small variant changes the anchors
+
+
+def test_init_from_copies_matching_tensors_and_leaves_new_heads_fresh(tmp_path):
+    from semslam_plugins.yolact.train import init_from
+
+    torch.manual_seed(0)
+    src = Yolact(make_arch("small", input_size=128))
+    src.init_weights()
+    with torch.no_grad():
+        src.backbone.conv1.weight.add_(1.0)
+    path = save_weights(src, tmp_path / "src.pt", half=True)
+    dst = Yolact(make_arch("small", ["box", "person"], input_size=128))  # other classes: other conf layer
+    dst.init_weights()
+    report = init_from(dst, path)
+    assert torch.allclose(dst.backbone.conv1.weight, src.backbone.conv1.weight.half().float())
+    assert "prediction_layers.0.conf_layer.weight" in report["fresh"]
+    assert "prediction_layers.0.bbox_layer.weight" in report["loaded"]
+    other = tmp_path / "other.pt"
+    torch.save({"x": torch.zeros(3)}, other)
+    with pytest.raises(PluginError, match="no tensor matches"):
+        init_from(dst, other)
+
+
 def test_encode_decode_round_trip():
     pri = torch.tensor([[0.5, 0.5, 0.2, 0.2], [0.1, 0.9, 0.05, 0.3]])
     gt = torch.tensor([[0.3, 0.35, 0.62, 0.8], [0.0, 0.7, 0.2, 0.99]])

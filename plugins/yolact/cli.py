@@ -87,13 +87,14 @@ def train(
     cache: bool = typer.Option(True, "--cache/--no-cache", help="keep decoded training images in memory"),
     warmup: int = typer.Option(100, "--warmup", help="warm-up iterations"),
     reload_data: bool = typer.Option(False, "--reload-data", help="re-read DATA_DIR every epoch (a render still adding scenes)"),
+    init: Optional[Path] = typer.Option(None, "--init", help="start from a weights file (tensors whose name and shape match)"),
 ) -> None:
     """Train YOLACT on a COCO folder (85/15 split by scene, a checkpoint every epoch)."""
     from semslam_plugins.yolact.train import TrainOptions
     from semslam_plugins.yolact.train import train as run_train
 
     _setup_logging()
-    o = TrainOptions(variant=variant, size=size, epochs=epochs, batch=batch, lr=lr, optimizer=optimizer, workers=workers, threads=threads, max_minutes=max_minutes, seed=seed, resume=resume, device=device, log_every=log_every, cache=cache, warmup_iters=warmup, reload_data=reload_data)
+    o = TrainOptions(variant=variant, size=size, epochs=epochs, batch=batch, lr=lr, optimizer=optimizer, workers=workers, threads=threads, max_minutes=max_minutes, seed=seed, resume=resume, device=device, log_every=log_every, cache=cache, warmup_iters=warmup, reload_data=reload_data, init=str(init) if init else None)
     try:
         summary = run_train(data_dir, out, o)
     except SemslamError as e:

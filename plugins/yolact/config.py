@@ -84,8 +84,17 @@ def resnet50(class_names=COCO_CLASSES) -> YolactArch:
     return YolactArch(variant="resnet50", layers=[3, 4, 6, 3], class_names=list(class_names))
 
 
+#: anchor shapes of the small variant: the official three plus a tall one, with true heights.
+#: Square anchors (the official quirk) reach at most IoU ~0.4 with a standing person's box
+#: (about 1:3), below the 0.5 positive threshold, so people would get only their forced match.
+SMALL_ASPECT_RATIOS = [1.0, 0.5, 2.0, 0.25]
+
+
 def small(class_names=SEMSLAM_THING_CLASSES, input_size: int = 320) -> YolactArch:
-    """A slim ResNet-18-style network (about 2 M parameters, FPN 64, protonet 48) for real-time CPU use."""
+    """A slim ResNet-18-style network (about 2 M parameters, FPN 64, protonet 48) for real-time CPU use.
+
+    Unlike the official models it has rectangular anchors (:data:`SMALL_ASPECT_RATIOS`).
+    """
     return YolactArch(
         variant="small",
         block="basic",
@@ -96,6 +105,8 @@ def small(class_names=SEMSLAM_THING_CLASSES, input_size: int = 320) -> YolactArc
         proto_channels=48,
         class_names=list(class_names),
         input_size=input_size,
+        aspect_ratios=list(SMALL_ASPECT_RATIOS),
+        square_anchors=False,
     )
 
 

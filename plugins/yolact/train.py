@@ -49,6 +49,7 @@ class TrainOptions:
     cache: bool = True  # keep decoded (downscaled) training images in memory
     reload_data: bool = False  # re-read the annotations every epoch (train while a render is still adding scenes)
     resume: bool = False
+    init: str | None = None  # start from this weights file's tensors where names and shapes match (fine-tuning)
     device: str = "auto"
 
 
@@ -149,6 +150,8 @@ def train(data_dir: str | Path, out_dir: str | Path, o: TrainOptions, on_window:
     o.size = arch.input_size
     model = Yolact(arch)
     model.init_weights()
+    if o.init and ckpt is None:
+        init_from(model, o.init)
     opt, base_lr = _optimizer(model, o)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -247,6 +250,32 @@ def train(data_dir: str | Path, out_dir: str | Path, o: TrainOptions, on_window:
             log.info("time budget of %.1f min spent; stopping after epoch %d", o.max_minutes, state.epoch)
             break
     return {"out_dir": str(out), "epochs": state.epoch, "iterations": state.iteration, "elapsed_s": state.elapsed_s, "history": state.history, "train_images": len(train_idx), "val_images": len(val_idx), "stopped_early": stopped_early}
+
+
+def init_from(model: Yolact, path: str | Path) -> dict[str, list[str]]:
+    """Copy a weights file's tensors into ``model`` where name and shape match; report the rest.
+
+    For fine-tuning from another model: a changed class list or anchor set leaves the
+    prediction layers freshly initialised, the backbone, FPN and protonet are reused.
+    """
+    from semslam_plugins.yolact.weights import FORMAT, read_file
+
+    obj = read_file(path)
+    state = obj["state_dict"] if obj.get("format") == FORMAT else obj
+    own = model.state_dict()
+    loaded, skipped = [], []
+    for k, v in state.items():
+        if k in own and isinstance(v, torch.Tensor) and v.shape == own[k].shape:
+            own[k] = v.to(own[k].dtype)
+            loaded.append(k)
+        else:
+            skipped.append(k)
+    if not loaded:
+        raise PluginError(f"--init {path}: no tensor matches this network by name and shape")
+    model.load_state_dict(own)
+    fresh = [k for k in own if k not in set(loaded)]
+    log.info("initialised %d tensors from %s; %d left fresh (%s)", len(loaded), path, len(fresh), ", ".join(fresh[:6]) + (" ..." if len(fresh) > 6 else ""))
+    return {"loaded": loaded, "skipped": skipped, "fresh": fresh}
 
 
 def _emit(rec: dict[str, Any], path: Path, cb: Callable[[dict[str, Any]], None] | None) -> None:
