@@ -8,11 +8,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from semslam.classes import class_id
 from semslam.config import SyntheticOptions
 from semslam.datasets.synthetic import SyntheticSequence
-from semslam.datasets.tum_writer import export_tum, rotation_to_quaternion
+from semslam.datasets.tum_writer import export_tum
 from semslam.errors import SourceError
 
 W, H = 160, 120
@@ -230,7 +231,7 @@ def test_export_tum_round_trip(tmp_path, seq):
     t = np.array(gt[1][1:4], float)
     assert np.allclose(t, f.gt_pose[:3, 3], atol=1e-6)
     q = np.array(gt[1][4:8], float)
-    assert np.allclose(np.abs(q @ rotation_to_quaternion(f.gt_pose[:3, :3])), 1.0, atol=1e-6)
+    assert np.allclose(np.abs(q @ Rotation.from_matrix(f.gt_pose[:3, :3]).as_quat()), 1.0, atol=1e-6)
 
 
 def test_bad_background_folder_raises_source_error(tmp_path):

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from semslam.datasets.tum import rot_to_quat
 from semslam.errors import SemslamError
 
 log = logging.getLogger(__name__)
@@ -45,12 +46,6 @@ def _stamp(ts, t: float):
     if nsec >= 1_000_000_000:
         sec, nsec = sec + 1, nsec - 1_000_000_000
     return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
-
-
-def _quat(R: np.ndarray) -> np.ndarray:
-    from semslam.datasets.tum import rot_to_quat
-
-    return rot_to_quat(R)
 
 
 class _Msgs:
@@ -93,7 +88,7 @@ class _Msgs:
         )
 
     def pose_stamped(self, t: float, T: np.ndarray):
-        q = _quat(T[:3, :3])
+        q = rot_to_quat(T[:3, :3])
         G = self.T
         pose = G["geometry_msgs/msg/Pose"](
             position=G["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
@@ -102,7 +97,7 @@ class _Msgs:
         return G["geometry_msgs/msg/PoseStamped"](header=self.header(t, WORLD_FRAME), pose=pose)
 
     def tf(self, t: float, T: np.ndarray):
-        q = _quat(T[:3, :3])
+        q = rot_to_quat(T[:3, :3])
         G = self.T
         tr = G["geometry_msgs/msg/Transform"](
             translation=G["geometry_msgs/msg/Vector3"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
