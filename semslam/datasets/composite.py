@@ -30,6 +30,8 @@ from semslam.datasets.synthetic import (
     TextureBank,
     kinect_depth,
     make_path,
+    mover_kinds,
+    place_movers,
     to_uint8,
 )
 from semslam.errors import SourceError
@@ -194,9 +196,7 @@ class CompositeScene:
 
     def _make_movers(self, rng: np.random.Generator) -> list[Mover]:
         opts = self.options
-        kinds = ["person"] * opts.people
-        if opts.people >= 1 and rng.random() < 0.35:
-            kinds.append("dog")
+        kinds = mover_kinds(rng, opts.people)
         Ginv = np.linalg.inv(self.ground)
         cam_g = (self.poses[:, :3, 3] @ Ginv[:3, :3].T + Ginv[:3, 3])[:, :2]
         times = self.timestamps - self.timestamps[0]
@@ -208,30 +208,26 @@ class CompositeScene:
         dmin, dmax = float(np.clip(0.8 * d_axis, 1.2, 2.0)), float(np.clip(1.3 * d_axis, 2.0, 3.0))
         if opts.mover_distance is not None:
             dmin, dmax = sorted(float(d) for d in opts.mover_distance)
-        movers: list[Mover] = []
-        for k, kind in enumerate(kinds):
+
+        def new_mover(k: int, kind: str) -> Mover:
             m = Mover(kind, k + 1, rng, self.materials)
             m.ground = self.ground
-            best, best_bad = None, np.inf
-            for attempt in range(80):
-                size = 1.0 - 0.6 * attempt / 80  # cramped real rooms: try shorter paths later
-                path = make_path(rng, np.zeros(2), rng.uniform(-0.6, 0.6), dmin, dmax, kind, size)
-                m.path = path
-                traj = np.stack([m.position(times[j]) for j in check])
-                bad = 20.0 * self._blocked(path.sample(64))
-                bad += float(np.sum(np.maximum(1.1 - np.linalg.norm(traj - cam_g[check], axis=1), 0)))
-                for o in movers:
-                    ot = np.stack([o.position(times[j]) for j in check])
-                    bad += float(np.sum(np.maximum(m.radius + o.radius - np.linalg.norm(traj - ot, axis=1), 0)))
-                if bad < best_bad:
-                    best, best_bad = path, bad
-                if bad == 0:
-                    break
-            m.path = best
-            if best_bad > 0:
-                log.debug("mover %d: best path still crosses seen obstacles or nears the camera (penalty %.2f)", k, best_bad)
-            movers.append(m)
-        return movers
+            return m
+
+        def propose(kind: str, attempt: int):
+            size = 1.0 - 0.6 * attempt / 80  # cramped real rooms: try shorter paths later
+            return make_path(rng, np.zeros(2), rng.uniform(-0.6, 0.6), dmin, dmax, kind, size)
+
+        return place_movers(
+            kinds,
+            new_mover,
+            propose,
+            lambda path: 20.0 * self._blocked(path.sample(64)),  # through obstacles the real frames show
+            times[check],
+            cam_g[check],
+            camera_clearance=1.1,
+            attempts=80,
+        )
 
     # -- frames --------------------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import colorsys
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -1175,9 +1176,7 @@ class SyntheticSequence:
 
     def _make_movers(self, rng: np.random.Generator) -> list[Mover]:
         opts = self.options
-        kinds = ["person"] * opts.people
-        if opts.people >= 1 and rng.random() < 0.35:
-            kinds.append("dog")
+        kinds = mover_kinds(rng, opts.people)
         Lx, Ly, _ = self.room_size
         lo, hi = np.array([0.45, 0.45]), np.array([Lx - 0.45, Ly - 0.45])
         fwd = np.array([math.cos(self.cam_yaw0), math.sin(self.cam_yaw0)])
@@ -1186,29 +1185,21 @@ class SyntheticSequence:
         T = max(opts.frames - 1, 1) / opts.fps
         tcheck = np.linspace(0.0, T, 60)
         cam_xy = np.stack([self._camera_pose(t)[:2, 3] for t in tcheck])
-        movers: list[Mover] = []
-        for k, kind in enumerate(kinds):
-            m = Mover(kind, 0, rng, self.materials)  # instance ids are assigned after the furniture
-            best, best_bad = None, np.inf
-            for attempt in range(40):
-                path = make_path(rng, self.cam_home, self.cam_yaw0, 1.4, max(1.6, min(3.8, ahead - 0.3)), kind)
-                pts = path.sample(64)
-                bad = float(np.sum(np.maximum(lo - pts, 0) + np.maximum(pts - hi, 0)) * 10)
-                m.path = path
-                traj = np.stack([m.position(t) for t in tcheck])
-                bad += float(np.sum(np.maximum(0.9 - np.linalg.norm(traj - cam_xy, axis=1), 0)))
-                for o in movers:
-                    ot = np.stack([o.position(t) for t in tcheck])
-                    bad += float(np.sum(np.maximum(m.radius + o.radius - np.linalg.norm(traj - ot, axis=1), 0)))
-                if bad < best_bad:
-                    best, best_bad = path, bad
-                if bad == 0:
-                    break
-            m.path = best
-            if best_bad > 0:
-                log.debug("mover %d: no collision-free path found (penalty %.2f)", k, best_bad)
-            movers.append(m)
-        return movers
+
+        def outside_room(path: Path2D) -> float:
+            pts = path.sample(64)
+            return float(np.sum(np.maximum(lo - pts, 0) + np.maximum(pts - hi, 0)) * 10)
+
+        return place_movers(
+            kinds,
+            lambda k, kind: Mover(kind, 0, rng, self.materials),  # instance ids are assigned after the furniture
+            lambda kind, attempt: make_path(rng, self.cam_home, self.cam_yaw0, 1.4, max(1.6, min(3.8, ahead - 0.3)), kind),
+            outside_room,
+            tcheck,
+            cam_xy,
+            camera_clearance=0.9,
+            attempts=40,
+        )
 
     # -- room and furniture --------------------------------------------------------------------
 
@@ -1447,3 +1438,50 @@ def make_path(rng: np.random.Generator, home: np.ndarray, yaw0: float, dmin: flo
         pts = way
         closed = False
     return Path2D(pts, closed, speed, rng.uniform(0, 2 * np.pi))
+
+
+def mover_kinds(rng: np.random.Generator, people: int) -> list[str]:
+    """The movers of a scene: ``people`` persons, and a dog in about a third of the scenes with people."""
+    kinds = ["person"] * people
+    if people >= 1 and rng.random() < 0.35:
+        kinds.append("dog")
+    return kinds
+
+
+def place_movers(
+    kinds: list[str],
+    new_mover: Callable[[int, str], Mover],
+    propose: Callable[[str, int], Path2D],
+    penalty: Callable[[Path2D], float],
+    t_check: np.ndarray,
+    cam_xy: np.ndarray,
+    camera_clearance: float,
+    attempts: int,
+) -> list[Mover]:
+    """Give each mover the first proposed path (``propose(kind, attempt)``) that costs nothing, else the cheapest of ``attempts``.
+
+    A path costs ``penalty(path)`` (walls, obstacles), how far it comes within
+    ``camera_clearance`` of the camera (ground-plane ``cam_xy`` at times ``t_check``),
+    and how far it overlaps the movers placed before it.
+    """
+    movers: list[Mover] = []
+    for k, kind in enumerate(kinds):
+        m = new_mover(k, kind)
+        others = [np.stack([o.position(t) for t in t_check]) for o in movers]
+        best, best_bad = None, np.inf
+        for attempt in range(attempts):
+            path = propose(kind, attempt)
+            m.path = path
+            traj = np.stack([m.position(t) for t in t_check])
+            bad = penalty(path) + float(np.sum(np.maximum(camera_clearance - np.linalg.norm(traj - cam_xy, axis=1), 0)))
+            for o, ot in zip(movers, others):
+                bad += float(np.sum(np.maximum(m.radius + o.radius - np.linalg.norm(traj - ot, axis=1), 0)))
+            if bad < best_bad:
+                best, best_bad = path, bad
+            if bad == 0:
+                break
+        m.path = best
+        if best_bad > 0:
+            log.debug("mover %d: no path without obstacles, camera or other movers in the way (penalty %.2f)", k, best_bad)
+        movers.append(m)
+    return movers
