@@ -9,14 +9,12 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from semslam.cli_common import console, out_console, user_errors
 from semslam.errors import SemslamError
 
 app = typer.Typer(help="semslam: visual SLAM in dynamic scenes, with clean semantic maps, logged to Rerun.", no_args_is_help=True, add_completion=False)
-console = Console(stderr=True)
-out_console = Console()
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -25,13 +23,6 @@ def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s", handlers=[RichHandler(console=console, show_path=False)], force=True)
     for noisy in ("matplotlib", "PIL", "numba"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
-
-
-def _fail(e: BaseException, code: int = 2) -> None:
-    from rich.markup import escape
-
-    console.print(f"[bold red]error:[/] {escape(str(e))}")
-    raise typer.Exit(code)
 
 
 @app.command()
@@ -63,7 +54,7 @@ def run(
         overrides["plugins"] = list(plugin)
     if no_record:
         overrides["recording"] = {"enabled": False}
-    try:
+    with user_errors():
         if resume:
             if out is None:
                 raise SemslamError("--resume needs --out pointing at the results folder of the interrupted run")
@@ -73,8 +64,6 @@ def run(
         else:
             cfg = build_config(config, **overrides)
         summary = _run_with_progress(cfg, resume)
-    except SemslamError as e:
-        _fail(e)
     _print_summary(summary)
     if summary.interrupted:
         raise typer.Exit(130)
@@ -132,7 +121,7 @@ def synth(
     from semslam.datasets.synthetic import SyntheticSequence
     from semslam.datasets.tum_writer import export_tum
 
-    try:
+    with user_errors():
         md = tuple(float(x) for x in mover_distance.split(",")) if mover_distance else None
         opts = SyntheticOptions(seed=seed, frames=frames, width=width, height=height, people=people, loop=loop, background=str(background) if background else None, mover_distance=md)
         seq = SyntheticSequence(opts)
@@ -147,8 +136,6 @@ def synth(
 
             with console.status(f"writing {fmt} bag ({len(seq)} frames)"):
                 write_bag(seq, out_dir, fmt=fmt, storage=storage)
-    except SemslamError as e:
-        _fail(e)
     out_console.print(f"wrote {len(seq)} frames to {out_dir}")
 
 
@@ -163,10 +150,8 @@ def eval_cmd(
     """ATE (SE(3) Umeyama-aligned RMSE) and RPE of TRAJ against GT."""
     from semslam.eval import evaluate_files
 
-    try:
+    with user_errors():
         res = evaluate_files(traj, gt, delta_s=delta, max_diff_s=max_diff)
-    except SemslamError as e:
-        _fail(e)
     if as_json:
         out_console.print_json(json.dumps(res))
         return
@@ -184,10 +169,8 @@ def plugins(as_json: bool = typer.Option(False, "--json"), plugin: List[str] = t
     """List every loaded plugin: version, the components it registers, and its hooks."""
     from semslam.plugins import get_plugin_manager, plugin_table
 
-    try:
+    with user_errors():
         rows = plugin_table(get_plugin_manager(plugin))
-    except SemslamError as e:
-        _fail(e)
     if as_json:
         out_console.print_json(json.dumps(rows))
         return
@@ -204,10 +187,8 @@ def config_cmd(config: Optional[Path] = typer.Option(None, "--config", "-c")) ->
     """Print the effective configuration (defaults, SEMSLAM_* environment, and --config) as YAML."""
     from semslam.config import build_config
 
-    try:
+    with user_errors():
         out_console.print(build_config(config).to_yaml(), highlight=False)
-    except SemslamError as e:
-        _fail(e)
 
 
 #: modules that add commands: each has ``register(app: typer.Typer) -> None``

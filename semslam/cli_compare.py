@@ -37,9 +37,9 @@ def compare_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from semslam.cli import _fail, _setup_logging, console, out_console
+    from semslam.cli import _setup_logging
+    from semslam.cli_common import console, out_console, user_errors
     from semslam.compare import compare
-    from semslam.errors import SemslamError
     from semslam.pipeline import default_out_dir
 
     _setup_logging(verbose)
@@ -48,7 +48,7 @@ def compare_cmd(
     if seed is not None:
         overrides["synthetic"] = {"seed": seed}
     wr = None if writers is None else [w.strip() for w in writers.split(",") if w.strip()]
-    try:
+    with user_errors():
         with Progress(TextColumn("[bold]compare[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=console, transient=True) as prog:
             task = prog.add_task("", total=None)
 
@@ -72,8 +72,6 @@ def compare_cmd(
                 progress=progress,
                 **overrides,
             )
-    except SemslamError as e:
-        _fail(e)
     for src in dict.fromkeys(r["source"] for r in res.rows):
         t = Table(title=f"{src}")
         cols = ["detectors", "odometry", "ate_rmse_m", "rpe_trans_m", "rpe_rot_deg", "mask_f1", "mask_iou", "fps", "cpu_ms_per_frame", "peak_rss_mb"]

@@ -6,17 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
-
-from semslam.errors import SemslamError
-
-console = Console(stderr=True)
-out_console = Console()
-
-
-def _fail(e: BaseException, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {e}")
-    raise typer.Exit(code)
+from semslam.cli_common import console, out_console, user_errors
 
 
 def view(
@@ -28,7 +18,7 @@ def view(
     """Show a recording: the native Rerun viewer where there is a display, else the web viewer on localhost."""
     from semslam import viewer
 
-    try:
+    with user_errors():
         rrd = viewer.resolve_recording(target)
         if not web and viewer.has_display():
             code = viewer.open_native(rrd)
@@ -41,8 +31,6 @@ def view(
                 console.print("serving on localhost; Ctrl+C to stop")
 
             code = viewer.serve_forever(rrd, web_port=port, grpc_port=grpc_port, on_ready=ready)
-    except SemslamError as e:
-        _fail(e)
     if code:
         raise typer.Exit(code)
 
@@ -59,10 +47,8 @@ def snapshot(
     """Render a PNG of the real Rerun web viewer showing the recording, in headless Chromium."""
     from semslam import viewer
 
-    try:
+    with user_errors():
         res = viewer.snapshot(target, out, time_spec=time, size=viewer.parse_size(size), timeout_s=timeout)
-    except SemslamError as e:
-        _fail(e)
     where = f" at {res.timeline}={res.time}" if res.timeline else ""
     out_console.print(f"wrote {res.path} ({res.size[0]}x{res.size[1]}{where}, {len(res.entities)} entities, {res.seconds:.0f} s)")
 
@@ -75,10 +61,8 @@ def plots(
     """Plot a run against ground truth: trajectory top view, xyz over time, APE and mask F1 over time."""
     from semslam.plots import write_run_plots
 
-    try:
+    with user_errors():
         written = write_run_plots(target, gt=gt, out=out)
-    except SemslamError as e:
-        _fail(e)
     for p in written:
         out_console.print(f"wrote {p}")
 

@@ -8,13 +8,9 @@ from typing import List, Optional
 
 import typer
 
+from semslam.cli_common import console, out_console, user_errors
+
 vocab_app = typer.Typer(help="ORB vocabularies (DBoW2 text format, as ORB-SLAM2/3 read them): build one from images, check a file.", no_args_is_help=True)
-
-
-def _console():
-    from rich.console import Console
-
-    return Console(stderr=True), Console()
 
 
 @vocab_app.command("build")
@@ -30,18 +26,15 @@ def build(
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Build an ORB vocabulary from IMAGES_OR_FOLDERS and write it to OUT."""
-    from semslam.cli import _fail, _setup_logging
-    from semslam.errors import SemslamError
+    from semslam.cli import _setup_logging
     from semslam.vocab import build_vocabulary, collect_images
 
     _setup_logging(verbose)
-    err, out_console = _console()
-    try:
+    err = console
+    with user_errors():
         images = collect_images(inputs, max_images)
         err.print(f"[bold]vocab[/] {len(images)} images, k={k}, L={levels}, {features} features per image")
         rep = build_vocabulary(out, images, k=k, levels=levels, features=features, max_descriptors=max_descriptors, seed=seed, progress=lambda msg: err.print(f"[bold]vocab[/] {msg}"))
-    except SemslamError as e:
-        _fail(e)
     out_console.print(f"wrote {rep.path}: {rep.words} words ({rep.nodes} nodes, k={rep.k}, L={rep.levels}) from {rep.descriptors} descriptors of {rep.images} images in {rep.seconds:.1f} s; sha256 {rep.sha256[:16]}")
 
 
@@ -52,16 +45,11 @@ def check(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Check that PATH is a vocabulary ORB-SLAM3 can load; print its header and hash."""
-    from semslam.cli import _fail
-    from semslam.errors import SemslamError
     from semslam.vocab import check_vocabulary, file_sha256
 
-    _, out_console = _console()
-    try:
+    with user_errors():
         info = check_vocabulary(path, full=full)
         d = info.as_dict() | {"sha256": file_sha256(path)}
-    except SemslamError as e:
-        _fail(e)
     if as_json:
         out_console.print_json(json.dumps(d))
         return

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from semslam.cli import app
@@ -67,3 +68,17 @@ def test_config_command_prints_effective_yaml(tmp_path, monkeypatch):
     monkeypatch.setenv("SEMSLAM_FUSION__DILATE_PX", "9")
     r = runner.invoke(app, ["config"])
     assert r.exit_code == 0 and "dilate_px: 9" in r.output
+
+
+@pytest.mark.parametrize(
+    "args, named",
+    [
+        (["yolact", "info", "no-such-weights.pt"], "no-such-weights.pt"),
+        (["vocab", "check", "no-such-vocab.txt"], "no-such-vocab.txt"),
+        (["plots", "no-such-run"], "no-such-run"),
+    ],
+)
+def test_every_command_group_reports_user_errors_the_same_way(args, named):
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2, r.output
+    assert "error:" in r.output and named in r.output and "Traceback" not in r.output

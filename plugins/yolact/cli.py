@@ -13,7 +13,7 @@ from rich.console import Console
 from rich.logging import RichHandler
 from rich.table import Table
 
-from semslam.errors import SemslamError
+from semslam.cli_common import user_errors
 
 app = typer.Typer(help="YOLACT instance segmentation: render synthetic COCO sets, train, evaluate, inspect weights.", no_args_is_help=True)
 console = Console()
@@ -32,11 +32,6 @@ def _parse_size(size: str) -> tuple[int, int]:
     except ValueError:
         raise typer.BadParameter(f"expected WxH such as 640x480, got {size!r}") from None
     return w, h
-
-
-def _fail(e: Exception) -> None:
-    console.print(f"[bold red]error:[/] {e}")
-    raise typer.Exit(1)
 
 
 @app.command()
@@ -59,10 +54,8 @@ def render(
     opts = RenderOptions(scenes=scenes, frames_per_scene=frames_per_scene, width=w, height=h, seed=seed, people=(people_min, people_max), frames_span=span)
     t0 = time.monotonic()
     with console.status("rendering") as status:
-        try:
+        with user_errors():
             path = render_dataset(out_dir, opts, progress=lambda i, n: status.update(f"rendering scene {i}/{n}"), workers=workers)
-        except SemslamError as e:
-            _fail(e)
     coco = json.loads(path.read_text())
     console.print(f"wrote {len(coco['images'])} images, {len(coco['annotations'])} instances to {path} in {time.monotonic() - t0:.0f} s")
 
@@ -95,10 +88,8 @@ def train(
 
     _setup_logging()
     o = TrainOptions(variant=variant, size=size, epochs=epochs, batch=batch, lr=lr, optimizer=optimizer, workers=workers, threads=threads, max_minutes=max_minutes, seed=seed, resume=resume, device=device, log_every=log_every, cache=cache, warmup_iters=warmup, reload_data=reload_data, init=str(init) if init else None)
-    try:
+    with user_errors():
         summary = run_train(data_dir, out, o)
-    except SemslamError as e:
-        _fail(e)
     console.print(f"trained {summary['epochs']} epochs ({summary['iterations']} iterations, {summary['elapsed_s'] / 60:.1f} min); weights: {out / 'model.pt'}")
 
 
@@ -118,12 +109,10 @@ def evaluate_cmd(
 
     _setup_logging()
     out = out or weights.parent / f"eval_{data_dir.name}"
-    try:
+    with user_errors():
         model = load_weights(weights, pick_device(device))
         with console.status("evaluating") as status:
             m = evaluate(model, data_dir, out, opts=DetectOptions(score_threshold=score_threshold, top_k=50), progress=lambda i, n: status.update(f"image {i}/{n}"))
-    except SemslamError as e:
-        _fail(e)
     t = Table(title=f"{weights.name} on {data_dir}")
     for col in ("class", "instances", "mask AP", "mask AP50", "box AP", "box AP50"):
         t.add_column(col)
@@ -154,7 +143,7 @@ def export(
     from semslam_plugins.yolact.model import Yolact
     from semslam_plugins.yolact.weights import load_weights, read_file, save_weights
 
-    try:
+    with user_errors():
         obj = read_file(checkpoint)
         if "optimizer" in obj and "arch" in obj:  # a last.pt training checkpoint
             model = Yolact(YolactArch.from_dict(obj["arch"]))
@@ -163,8 +152,6 @@ def export(
         else:
             model = load_weights(checkpoint)
             meta = dict(getattr(model, "meta", {}))
-    except SemslamError as e:
-        _fail(e)
     if metrics is not None:
         m = json.loads(metrics.read_text())
         meta["validation"] = {"images": m.get("images"), "mask": {k: v for k, v in m["mask"].items()}, "box": {k: v for k, v in m["box"].items()}}
@@ -179,10 +166,8 @@ def info(weights: Path = typer.Argument(..., help="weights file")) -> None:
     from semslam_plugins.yolact.model import count_parameters
     from semslam_plugins.yolact.weights import load_weights
 
-    try:
+    with user_errors():
         model = load_weights(weights)
-    except SemslamError as e:
-        _fail(e)
     a = model.arch
     console.print(f"[bold]{weights}[/] ({weights.stat().st_size / 1e6:.1f} MB)")
     console.print(f"variant {a.variant}: {a.block} blocks {a.layers}, widths {a.widths}, FPN {a.fpn_channels}, protonet {a.proto_channels} -> {a.num_prototypes} prototypes")

@@ -1,0 +1,34 @@
+"""What the command modules share: the two consoles and the one way a user error ends a command."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import NoReturn
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+
+from semslam.errors import SemslamError
+
+console = Console(stderr=True)  # progress, logs and errors
+out_console = Console()  # results (tables, JSON, what was written)
+
+#: exit status of a command stopped by a user error (bad input, bad option, missing file)
+USER_ERROR = 2
+
+
+def fail(e: BaseException, code: int = USER_ERROR) -> NoReturn:
+    """Print ``error: <message>`` (no traceback) and exit with ``code``."""
+    console.print(f"[bold red]error:[/] {escape(str(e))}")
+    raise typer.Exit(code)
+
+
+@contextmanager
+def user_errors() -> Iterator[None]:
+    """Turn a :class:`~semslam.errors.SemslamError` raised inside into :func:`fail`."""
+    try:
+        yield
+    except SemslamError as e:
+        fail(e)
