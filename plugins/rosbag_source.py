@@ -13,9 +13,10 @@ from pathlib import Path
 from semslam import hookimpl
 from semslam.config import RunConfig, validate_options
 from semslam.datasets.rosbag import RosbagOptions
+from semslam.source import SequenceSource
 
 
-class RosbagSource:
+class RosbagSource(SequenceSource):
     """ROS1 .bag files and ROS2 bag folders (sqlite3, mcap): Image/CompressedImage colour and depth, CameraInfo, ground-truth poses."""
 
     name = "rosbag"
@@ -30,21 +31,10 @@ class RosbagSource:
         from semslam.datasets.rosbag import RosbagSequence
 
         opts = validate_options(RosbagOptions, config.component_options(self.name), self.name)
-        self.seq = RosbagSequence(spec, config.source_options, opts)
-        self.intrinsics = self.seq.intrinsics
-        self.description = self.seq.description
-
-    def __len__(self) -> int:
-        return len(self.seq)
-
-    def frame(self, i: int):
-        return self.seq.frame(i)
+        self.wrap(RosbagSequence(spec, config.source_options, opts))
 
     def __iter__(self):
         return iter(self.seq)
-
-    def close(self) -> None:
-        self.seq.close()
 
 
 @hookimpl

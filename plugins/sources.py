@@ -6,9 +6,10 @@ from pathlib import Path
 
 from semslam import hookimpl
 from semslam.config import RunConfig
+from semslam.source import SequenceSource
 
 
-class TumSource:
+class TumSource(SequenceSource):
     """TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt; optional camera.txt, masks/, labels/)."""
 
     name = "tum"
@@ -21,18 +22,10 @@ class TumSource:
     def __init__(self, spec: str, config: RunConfig) -> None:
         from semslam.datasets.tum import TumSequence
 
-        self.seq = TumSequence(spec, config.source_options)
-        self.intrinsics = self.seq.intrinsics
-        self.description = self.seq.description
-
-    def __len__(self) -> int:
-        return len(self.seq)
-
-    def frame(self, i: int):
-        return self.seq.frame(i)
+        self.wrap(TumSequence(spec, config.source_options))
 
 
-class SyntheticSource:
+class SyntheticSource(SequenceSource):
     """The built-in synthetic dynamic indoor sequence (open3d ray casting, full ground truth)."""
 
     name = "synthetic"
@@ -48,12 +41,10 @@ class SyntheticSource:
         so = config.source_options
         if so.frames is not None:
             opts = opts.model_copy(update={"frames": so.start + so.frames * so.stride})
-        self.seq = SyntheticSequence(opts)
+        self.wrap(SyntheticSequence(opts))
         self._index = list(range(so.start, len(self.seq), so.stride))
         if so.frames is not None:
             self._index = self._index[: so.frames]
-        self.intrinsics = self.seq.intrinsics
-        self.description = self.seq.description
 
     def __len__(self) -> int:
         return len(self._index)
