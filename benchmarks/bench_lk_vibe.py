@@ -1,8 +1,8 @@
 """Speed and mask quality of lk_vibe against background-subtraction baselines.
 
 On the same frames, in one run and on one thread: ``lk_vibe`` (LK compensation + ViBe+),
-plain ViBe without motion compensation, OpenCV MOG2 and KNN, and BGSLibrary's ViBe when
-``pybgs`` imports. Prints per-frame time (thread CPU time and wall time) and the mask
+plain ViBe without motion compensation, OpenCV MOG2 and KNN, and BGSLibrary's ViBe (at the
+same processing scale and at full size) when ``pybgs`` imports (``bash scripts/setup_pybgs.sh``). Prints per-frame time (thread CPU time and wall time) and the mask
 precision / recall / F1 / IoU accumulated over the frames after ``--skip``.
 
     python benchmarks/bench_lk_vibe.py --source synthetic --frames 60
@@ -65,17 +65,36 @@ def load_frames(args: argparse.Namespace) -> list[tuple]:
 
 
 class _PyBGS:
+    """BGSLibrary's ViBe (C++, plain ViBe, no motion compensation), at ``scale`` of the frame size."""
+
     name = "bgslibrary ViBe"
 
-    def __init__(self) -> None:
+    def __init__(self, scale: float = 1.0) -> None:
+        import tempfile
+
         import pybgs
 
-        self.algo = pybgs.ViBe()
+        # BGSLibrary reads and writes ./config/<Algorithm>.xml: give it a scratch folder
+        self._dir = tempfile.TemporaryDirectory(prefix="semslam-pybgs-")
+        os.makedirs(os.path.join(self._dir.name, "config"))
+        cwd = os.getcwd()
+        os.chdir(self._dir.name)
+        try:
+            self.algo = pybgs.ViBe()
+        finally:
+            os.chdir(cwd)
+        self.scale = scale
 
     def detect(self, rgb: np.ndarray) -> np.ndarray:
-        fg = self.algo.apply(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        h, w = rgb.shape[:2]
+        img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        if self.scale != 1.0:
+            img = cv2.resize(img, (max(8, round(w * self.scale)), max(8, round(h * self.scale))), interpolation=cv2.INTER_AREA)
+        fg = self.algo.apply(img)
         if fg.ndim == 3:
             fg = fg.max(axis=2)
+        if fg.shape != (h, w):
+            fg = cv2.resize(fg, (w, h), interpolation=cv2.INTER_NEAREST)
         return fg > 0
 
 
@@ -100,9 +119,10 @@ def methods(args: argparse.Namespace, has_depth: bool) -> list[tuple[str, object
         ("OpenCV KNN", KNNDetector({"process_scale": args.scale})),
     ]
     try:
-        out.append(("BGSLibrary ViBe (full res)", _PyBGS()))
+        out.append(("BGSLibrary ViBe", _PyBGS(args.scale)))
+        out.append(("BGSLibrary ViBe, full size", _PyBGS(1.0)))
     except ImportError:
-        pass
+        print("(pybgs not installed: no BGSLibrary rows; bash scripts/setup_pybgs.sh adds it)")
     return out
 
 
