@@ -4,7 +4,9 @@ Scenes:
 
 * ``7scenes``        the shared 7-Scenes excerpt (static, real; detector ``none``)
 * ``movers-none``    7-Scenes with synthetic people composited in, detector ``none``
-* ``movers-oracle``  the same frames, detector ``oracle`` (ground-truth masks)
+* ``movers-oracle``  the same frames, detector ``oracle`` (ground-truth masks); ``movers-DET``
+  for any other detector (``movers-lk_vibe``); ``--people`` and ``--mover-distance`` set how
+  many people walk and how near
 * ``loop``           a synthetic room sequence whose camera returns to its start (detector ``oracle``)
 
 Backends: ``open3d`` (frame-to-keyframe, its default), ``open3d-f2f``
@@ -36,6 +38,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from tables import markdown_table
 
 if TYPE_CHECKING:
     from semslam.compare import CachedSource
@@ -70,7 +74,7 @@ TUNE = [
 ]
 
 
-def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, int]) -> tuple[CachedSource, str]:
+def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, int], movers: dict | None = None) -> tuple[CachedSource, str]:
     from semslam.config import SourceOptions, SyntheticOptions
 
     if name == "7scenes":
@@ -83,7 +87,7 @@ def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, i
     from semslam.datasets.synthetic import SyntheticSequence
 
     if name.startswith("movers-"):
-        opts = SyntheticOptions(seed=1, frames=frames, people=2, background=str(SEVEN_SCENES))
+        opts = SyntheticOptions(**{"seed": 1, "frames": frames, "people": 2, "background": str(SEVEN_SCENES), **(movers or {})})
         detector = name.split("-", 1)[1]
     elif name == "loop":
         w, h = loop_size
@@ -150,14 +154,6 @@ def end_point_error(out_dir: Path, source: CachedSource) -> float:
     return float(np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]))
 
 
-def table(rows: list[list[str]], header: list[str]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    fmt = "| " + " | ".join(f"{{:{w}}}" for w in widths) + " |"
-    lines = [fmt.format(*header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-    lines += [fmt.format(*r) for r in rows]
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="7scenes,movers-none,movers-oracle,loop")
@@ -165,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=100, help="frames of 7-Scenes (with and without movers)")
     ap.add_argument("--loop-frames", type=int, default=90, help="frames of the synthetic loop")
     ap.add_argument("--loop-size", default="320x240", help="image size of the synthetic loop")
+    ap.add_argument("--people", type=int, default=2, help="people composited into the movers-* scenes")
+    ap.add_argument("--mover-distance", default=None, help="NEAR,FAR metres from the camera the movers-* people walk at (default: where the view meets the floor)")
+    ap.add_argument("--movers-seed", type=int, default=1, help="seed of the movers-* compositing")
     ap.add_argument("--tune", action="store_true", help="kiss_icp option sweep on 7-Scenes instead")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
@@ -183,22 +182,25 @@ def main(argv: list[str] | None = None) -> int:
             r = run_backend(src, det, "kiss_icp", opts)
             rows.append(["7scenes", f"kiss_icp {label}", f"{r['ate_cm']:.2f}", f"{r['rpe_cm']:.2f}", f"{r['rpe_deg']:.2f}", f"{r['end_cm']:.1f}", f"{r['backend_ms']:.1f}", f"{r['backend_cpu_ms']:.1f}", f"{r['backend_fps']:.0f}", str(r["fails"]), ""])
             logging.getLogger("bench").info("%s: %.1f s", label, time.perf_counter() - t)
-            print(table(rows[-1:], header).splitlines()[-1], flush=True)
+            print(markdown_table(rows[-1:], header).splitlines()[-1], flush=True)
         print()
-        print(table(rows, header))
+        print(markdown_table(rows, header))
         return 0
     w, h = (int(x) for x in a.loop_size.lower().split("x"))
+    movers = {"people": a.people, "seed": a.movers_seed}
+    if a.mover_distance:
+        movers["mover_distance"] = tuple(float(v) for v in a.mover_distance.split(","))
     for scene in a.scenes.split(","):
-        src, det = load_scene(scene.strip(), a.frames, a.loop_frames, (w, h))
+        src, det = load_scene(scene.strip(), a.frames, a.loop_frames, (w, h), movers)
         for b in a.backends.split(","):
             odometry, opts = BACKENDS[b.strip()]
             opts = {**SCENE_OPTIONS.get(scene.strip(), {}).get(odometry, {}), **opts}
             r = run_backend(src, det, odometry, opts)
             rows.append([f"{scene} ({det})", b, f"{r['ate_cm']:.2f}", f"{r['rpe_cm']:.2f}", f"{r['rpe_deg']:.2f}", f"{r['end_cm']:.1f}", f"{r['backend_ms']:.1f}", f"{r['backend_cpu_ms']:.1f}", f"{r['backend_fps']:.0f}", str(r["fails"]), str(r["loops"])])
-            print(table(rows[-1:], header).splitlines()[-1], flush=True)
+            print(markdown_table(rows[-1:], header).splitlines()[-1], flush=True)
         del src
     print()
-    print(table(rows, header))
+    print(markdown_table(rows, header))
     return 0
 
 

@@ -39,6 +39,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from tables import markdown_table
+
+if TYPE_CHECKING:
+    from semslam.compare import CachedSource
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -53,7 +59,7 @@ def _import_plugin() -> None:
         sys.path.insert(0, str(REPO / "plugins" / "orbslam3"))
 
 
-def load_scene(name: str, frames: int, people: int, seed: int) -> FrameList:
+def load_scene(name: str, frames: int, people: int, seed: int) -> CachedSource:
     from semslam.config import SourceOptions, SyntheticOptions
     from semslam.datasets.tum import TumSequence
 
@@ -89,7 +95,7 @@ def vocabulary(path: str | None, cache: Path) -> Path:
     return out
 
 
-def run(source: FrameList, detector: str, vocab: Path, fill: str) -> dict:
+def run(source: CachedSource, detector: str, vocab: Path, fill: str) -> dict:
     from semslam import runner
     from semslam.config import build_config
 
@@ -154,15 +160,7 @@ def corner_study(frames: int, feathers=(0, 8, 16)) -> None:
                 new += int((~ref[xy[:, 1], xy[:, 0]]).sum())
             rows.append([fill, str(feather), f"{on / len(idx):.1f}", f"{new / len(idx):.1f}", f"{np.median(ms):.1f}"])
     print(f"# FAST corners per frame, mean over {len(idx)} frames of the board scene")
-    print(table(rows, header))
-
-
-def table(rows: list[list[str]], header: list[str]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    fmt = "| " + " | ".join(f"{{:{w}}}" for w in widths) + " |"
-    lines = [fmt.format(*header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-    lines += [fmt.format(*r) for r in rows]
-    return "\n".join(lines)
+    print(markdown_table(rows, header))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -212,10 +210,10 @@ def main(argv: list[str] | None = None) -> int:
         for det, fill in runs:
             r = run(src, det, vocab, fill)
             rows.append([scene, det, fill, f"{r['ate_cm']:.2f}", f"{r['ate_pf_cm']:.2f}", f"{r['leak']:.1f}", str(r["lost"]), str(r["maps"]), f"{r['fps']:.1f}", f"{r['track_ms']:.1f}", f"{r['track_cpu_ms']:.1f}"])
-            print(table(rows[-1:], header).splitlines()[-1], flush=True)
+            print(markdown_table(rows[-1:], header).splitlines()[-1], flush=True)
         del src
     print()
-    print(table(rows, header))
+    print(markdown_table(rows, header))
     return 0
 
 

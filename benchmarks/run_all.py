@@ -48,6 +48,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tables import markdown_table
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
 SEVEN_SCENES = SHARED / "7scenes_000-099"
@@ -313,9 +315,7 @@ def table(rows: list[dict]) -> str:
         lines.append(
             [r["data"], r["config"], str(r["frames"]), *st, f"{r['cpu_ms_per_frame']:.1f}", f"{r['fps']:.1f}", f"{1e3 / r['cpu_ms_per_frame']:.1f}", f"{r['rss_peak_mb']:.0f}", _f(rrd / 1024 if rrd else None)]
         )
-    widths = [max(len(h), *(len(l[i]) for l in lines)) for i, h in enumerate(head)] if lines else [len(h) for h in head]
-    fmt = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
-    return "\n".join([fmt(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *(fmt(l) for l in lines)])
+    return markdown_table(lines, head)
 
 
 def overheads(rows: list[dict]) -> list[str]:
