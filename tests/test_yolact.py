@@ -21,7 +21,7 @@ SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights"
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
 SHIPPED_PERSON_AP50_FLOOR = 0.5  # measured 0.77 on these frames (random weights: 0)
 SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.54
-SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.80
+SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.83
 
 
 # -- the official layout ----------------------------------------------------------------------
@@ -423,3 +423,23 @@ def test_semslam_weights_file_round_trip_fp16(tmp_path):
     for k, v in back.state_dict().items():
         assert torch.allclose(v.float(), ref[k].float().half().float()), k
     assert p.stat().st_size < 6e6
+
+
+def test_mask_threshold_travels_with_the_weights(tmp_path):
+    from semslam_plugins.yolact.detect import assemble_masks, model_mask_threshold
+
+    torch.manual_seed(0)
+    m = Yolact(make_arch("small", input_size=128))
+    m.init_weights()
+    assert model_mask_threshold(m) == 0.5  # the official value when a file says nothing
+    path = save_weights(m, tmp_path / "w.pt", half=True, meta={"mask_threshold": 0.3})
+    assert model_mask_threshold(load_weights(path)) == 0.3
+    proto = torch.rand(16, 16, 4)
+    coef = torch.randn(2, 4)
+    boxes = torch.tensor([[0.1, 0.1, 0.9, 0.9], [0.0, 0.0, 0.5, 0.5]])
+    low, high = assemble_masks(proto, coef, boxes, 48, 64, 0.3), assemble_masks(proto, coef, boxes, 48, 64, 0.7)
+    assert bool((high <= low).all()) and int(low.sum()) > int(high.sum())  # a lower threshold keeps more
+    from semslam_plugins.yolact import YolactDetector
+
+    assert YolactDetector({"weights": str(path), "device": "cpu"}).predictor.opts.mask_threshold == 0.3
+    assert YolactDetector({"weights": str(path), "device": "cpu", "mask_threshold": 0.6}).predictor.opts.mask_threshold == 0.6

@@ -55,6 +55,7 @@ class YolactConfig(BaseModel):
     dilate_px: int = Field(0, ge=0)  # grow the moving mask by this many pixels
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
     threads: int | None = Field(None, ge=1)  # torch CPU threads (default: torch's choice)
+    mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
 
 
 class YolactDetector:
@@ -66,7 +67,7 @@ class YolactDetector:
     def __init__(self, options: dict) -> None:
         import torch
 
-        from semslam_plugins.yolact.detect import DetectOptions, Predictor
+        from semslam_plugins.yolact.detect import DetectOptions, Predictor, model_mask_threshold
         from semslam_plugins.yolact.train import pick_device
         from semslam_plugins.yolact.weights import load_weights
 
@@ -81,6 +82,7 @@ class YolactDetector:
             nms_threshold=self.cfg.nms_threshold,
             score_threshold=self.cfg.score_threshold,
             top_k=self.cfg.top_k,
+            mask_threshold=self.cfg.mask_threshold or model_mask_threshold(self.model),
         )
         self.predictor = Predictor(self.model, opts)
         self._half = self.device.type == "cuda"

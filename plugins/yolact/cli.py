@@ -99,10 +99,11 @@ def evaluate_cmd(
     data_dir: Path = typer.Argument(..., help="COCO folder to evaluate on"),
     out: Optional[Path] = typer.Option(None, "--out", help="folder for metrics.json and pr_curve.png (default: next to the weights)"),
     score_threshold: float = typer.Option(0.0, "--score-threshold", help="drop detections below this score first"),
+    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", help="binarise masks above this (default: the weights file's, else 0.5)"),
     device: str = typer.Option("auto", "--device"),
 ) -> None:
     """Mask / box AP (COCOeval), per class, and a precision-recall curve over confidence thresholds."""
-    from semslam_plugins.yolact.detect import DetectOptions
+    from semslam_plugins.yolact.detect import DetectOptions, model_mask_threshold
     from semslam_plugins.yolact.evaluate import evaluate
     from semslam_plugins.yolact.train import pick_device
     from semslam_plugins.yolact.weights import load_weights
@@ -112,7 +113,8 @@ def evaluate_cmd(
     with user_errors():
         model = load_weights(weights, pick_device(device))
         with console.status("evaluating") as status:
-            m = evaluate(model, data_dir, out, opts=DetectOptions(score_threshold=score_threshold, top_k=50), progress=lambda i, n: status.update(f"image {i}/{n}"))
+            opts = DetectOptions(score_threshold=score_threshold, top_k=50, mask_threshold=mask_threshold or model_mask_threshold(model))
+            m = evaluate(model, data_dir, out, opts=opts, progress=lambda i, n: status.update(f"image {i}/{n}"))
     t = Table(title=f"{weights.name} on {data_dir}")
     for col in ("class", "instances", "mask AP", "mask AP50", "box AP", "box AP50"):
         t.add_column(col)
@@ -135,6 +137,7 @@ def export(
     out: Path = typer.Argument(..., help="inference weights file to write"),
     half: bool = typer.Option(True, "--half/--full", help="store fp16 tensors"),
     metrics: Optional[Path] = typer.Option(None, "--metrics", help="an eval metrics.json to record in the file"),
+    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", help="record this mask threshold as the model's own (chosen on validation data)"),
 ) -> None:
     """Write compact inference weights (no training-only head, fp16 by default)."""
     import torch
@@ -152,6 +155,10 @@ def export(
         else:
             model = load_weights(checkpoint)
             meta = dict(getattr(model, "meta", {}))
+    if mask_threshold is not None:
+        if not 0.0 < mask_threshold < 1.0:
+            raise typer.BadParameter(f"--mask-threshold {mask_threshold}: expected a value between 0 and 1")
+        meta["mask_threshold"] = float(mask_threshold)
     if metrics is not None:
         m = json.loads(metrics.read_text())
         meta["validation"] = {"images": m.get("images"), "mask": {k: v for k, v in m["mask"].items()}, "box": {k: v for k, v in m["box"].items()}}

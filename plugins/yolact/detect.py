@@ -44,6 +44,15 @@ class DetectOptions:
     max_detections: int = 100  # kept overall after NMS
     score_threshold: float = 0.0  # final filter (applied after NMS, before masks are assembled)
     top_k: int = 100  # final number of detections at most
+    mask_threshold: float = 0.5  # binarise sigmoid(mask) above this (official value; see model_mask_threshold)
+
+
+def model_mask_threshold(model: Yolact, default: float = 0.5) -> float:
+    """The mask threshold a weights file recommends (``meta["mask_threshold"]``), else ``default``.
+
+    A threshold chosen on validation data travels with the model it was chosen for.
+    """
+    return float(dict(getattr(model, "meta", {}) or {}).get("mask_threshold", default))
 
 
 def detect_one(out: dict[str, torch.Tensor], b: int, opts: DetectOptions):
@@ -68,20 +77,20 @@ def detect_one(out: dict[str, torch.Tensor], b: int, opts: DetectOptions):
     return b_boxes[:n], cls[:n], sc[:n], b_coef[:n]
 
 
-def assemble_masks(proto: torch.Tensor, coeffs: torch.Tensor, boxes: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """``sigmoid(proto @ coeffs^T)`` cropped to the boxes, upsampled to ``height x width``, thresholded at 0.5."""
+def assemble_masks(proto: torch.Tensor, coeffs: torch.Tensor, boxes: torch.Tensor, height: int, width: int, threshold: float = 0.5) -> torch.Tensor:
+    """``sigmoid(proto @ coeffs^T)`` cropped to the boxes, upsampled to ``height x width``, above ``threshold``."""
     if len(coeffs) == 0:
         return torch.zeros(0, height, width, dtype=torch.bool, device=proto.device)
     masks = torch.sigmoid(proto @ coeffs.t())  # h x w x K
     masks = crop(masks, boxes).permute(2, 0, 1).unsqueeze(0)
     masks = F.interpolate(masks, size=(height, width), mode="bilinear", align_corners=False)[0]
-    return masks > 0.5
+    return masks > threshold
 
 
 def postprocess(out: dict[str, torch.Tensor], b: int, height: int, width: int, opts: DetectOptions) -> Detections:
     """Full detections for batch item ``b``: boxes in pixels, full-resolution boolean masks."""
     boxes, cls, sc, coef = detect_one(out, b, opts)
-    masks = assemble_masks(out["proto"][b], coef, boxes, height, width)
+    masks = assemble_masks(out["proto"][b], coef, boxes, height, width, opts.mask_threshold)
     scale = torch.tensor([width, height, width, height], dtype=boxes.dtype, device=boxes.device)
     px = (boxes * scale).clamp(min=0)
     px[:, 0::2] = px[:, 0::2].clamp(max=width)

@@ -24,7 +24,7 @@ from pycocotools.cocoeval import COCOeval
 
 from semslam.errors import EvaluationError
 from semslam_plugins.yolact.data import CocoIndex, load_image
-from semslam_plugins.yolact.detect import DetectOptions, Detections, Predictor
+from semslam_plugins.yolact.detect import DetectOptions, Detections, Predictor, model_mask_threshold
 from semslam_plugins.yolact.model import Yolact
 
 log = logging.getLogger(__name__)
@@ -186,7 +186,7 @@ def evaluate(
     idx = list(range(len(index))) if indices is None else list(indices)
     if not idx:
         raise EvaluationError(f"{index.path}: no images to evaluate")
-    opts = opts or DetectOptions(conf_threshold=0.05, score_threshold=0.0, top_k=50)
+    opts = opts or DetectOptions(conf_threshold=0.05, score_threshold=0.0, top_k=50, mask_threshold=model_mask_threshold(model))
     results, per_image = _run(model, index, idx, opts, progress)
     coco = dict(index.coco)
     keep = {index.records[i].image_id for i in idx}
