@@ -117,11 +117,12 @@ class LKViBeDetector:
         sx = size[0] / rgb.shape[1]
         img = _downscale(rgb, size)
         grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        dproc = self._depth_small(depth, size) if depth is not None else None  # this frame's depth at the processing size
         if self._size != size or self._prev_grey is None:
             self.reset()
             self._size = size
             self.vibe.initialise(img)
-            self._remember(img, grey, depth)
+            self._remember(img, grey, depth, dproc)
             empty = np.zeros(rgb.shape[:2], bool)
             self.last = {"status": "initialised", "final": empty, "img": img}
             self.frames = 1
@@ -135,7 +136,7 @@ class LKViBeDetector:
             log.info("lk_vibe: frame %d: global motion unknown (%d tracks), background model restarted", self.frames, len(gm.p0))
             self.vibe.initialise(img)
             self._A = np.eye(3)
-            self._remember(img, grey, depth)
+            self._remember(img, grey, depth, dproc)
             empty = np.zeros(rgb.shape[:2], bool)
             self.last = {"status": "restarted", "motion": gm, "final": empty, "img": img}
             self.frames += 1
@@ -166,8 +167,7 @@ class LKViBeDetector:
         vetoed = 0
         self._chain_history(gm.rigid)
         new = None
-        if self._history and depth is not None and self._history[0][1] is not None:
-            dproc = self._depth_small(depth, size)
+        if self._history and dproc is not None and self._history[0][1] is not None:
             new = self._depth_change(dproc, self._history[0][1], K, self._history[0][2])
         growing = cfg.depth_grow and new is not None
         if cfg.depth_veto and self._history and depth is not None and final.any() and (not growing or cfg.grow_vibe_px > 0):
@@ -215,7 +215,7 @@ class LKViBeDetector:
             "depth_new": new,
             "grown": grown,
         }
-        self._remember(img, grey, depth)
+        self._remember(img, grey, depth, dproc)
         self.frames += 1
         return out
 
@@ -272,18 +272,18 @@ class LKViBeDetector:
         out = mask & ~drop[labels]
         return out, int(size[drop].sum())
 
-    def _remember(self, img: np.ndarray, grey: np.ndarray, depth: np.ndarray | None) -> None:
+    def _remember(self, img: np.ndarray, grey: np.ndarray, depth: np.ndarray | None, depth_small: np.ndarray | None) -> None:
         self._prev_rgb = img
         self._prev_grey = grey
         self._prev_corners = self.motion.corners(grey)
         self._prev_depth = depth
-        self._prev_depth_small = self._depth_small(depth, img.shape[1::-1]) if depth is not None else None
+        self._prev_depth_small = depth_small
 
     def _depth_small(self, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Depth at the processing resolution (nearest), 0 where invalid."""
         d = depth if (depth.shape[1], depth.shape[0]) == size else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
         d = np.asarray(d, np.float32)
-        return np.where(np.isfinite(d), d, 0).astype(np.float32)
+        return np.where(np.isfinite(d), d, np.float32(0))
 
     def _grow_in_depth(self, z: np.ndarray, seeds: np.ndarray, f: float = 1.0, support: np.ndarray | None = None) -> np.ndarray:
         """The depth-connected regions (no depth step above ``grow_abs_m + grow_rel * z``
