@@ -19,7 +19,7 @@ from semslam_plugins.yolact.weights import WeightsError, infer_arch, load_weight
 
 SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_small_synth.pt"
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
-SHIPPED_PERSON_AP50_FLOOR = 0.5  # measured 0.77 on these frames (random weights: 0)
+SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.77 on these frames (random weights: 0)
 SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.54
 SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.83
 
@@ -342,7 +342,7 @@ def shipped_detector():
         pytest.fail(f"the shipped model {SHIPPED} is missing")
     from semslam_plugins.yolact import YolactDetector
 
-    return YolactDetector({"device": "cpu", "score_threshold": 0.1})
+    return YolactDetector({"device": "cpu"})  # the detector's defaults
 
 
 def test_shipped_model_ap_on_unseen_seeds(unseen_frames, shipped_detector, tmp_path):
@@ -443,3 +443,15 @@ def test_mask_threshold_travels_with_the_weights(tmp_path):
 
     assert YolactDetector({"weights": str(path), "device": "cpu"}).predictor.opts.mask_threshold == 0.3
     assert YolactDetector({"weights": str(path), "device": "cpu", "mask_threshold": 0.6}).predictor.opts.mask_threshold == 0.6
+
+
+def test_mask_threshold_options_are_checked_before_any_file_is_read(tmp_path):
+    from typer.testing import CliRunner
+
+    from semslam.cli import app
+
+    for cmd in (["eval", str(tmp_path / "no-such.pt"), str(tmp_path)], ["export", str(tmp_path / "no-such.pt"), str(tmp_path / "out.pt")]):
+        r = CliRunner().invoke(app, ["yolact", *cmd, "--mask-threshold", "1.5"])
+        assert r.exit_code == 2 and "between 0 and 1" in r.output, r.output
+        assert "does not exist" not in r.output  # refused before the weights file was looked at
+    assert not (tmp_path / "out.pt").exists()

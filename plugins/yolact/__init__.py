@@ -82,7 +82,7 @@ class YolactDetector:
             nms_threshold=self.cfg.nms_threshold,
             score_threshold=self.cfg.score_threshold,
             top_k=self.cfg.top_k,
-            mask_threshold=self.cfg.mask_threshold or model_mask_threshold(self.model),
+            mask_threshold=model_mask_threshold(self.model, self.cfg.mask_threshold),
         )
         self.predictor = Predictor(self.model, opts)
         self._half = self.device.type == "cuda"

@@ -34,6 +34,13 @@ def _parse_size(size: str) -> tuple[int, int]:
     return w, h
 
 
+def _open_unit(value: Optional[float]) -> Optional[float]:
+    """A threshold strictly between 0 and 1 (checked before any file is read)."""
+    if value is not None and not 0.0 < value < 1.0:
+        raise typer.BadParameter(f"{value}: expected a value between 0 and 1")
+    return value
+
+
 @app.command()
 def render(
     out_dir: Path = typer.Argument(..., help="folder to write images/ and annotations.json into"),
@@ -99,12 +106,11 @@ def evaluate_cmd(
     data_dir: Path = typer.Argument(..., help="COCO folder to evaluate on"),
     out: Optional[Path] = typer.Option(None, "--out", help="folder for metrics.json and pr_curve.png (default: next to the weights)"),
     score_threshold: float = typer.Option(0.0, "--score-threshold", help="drop detections below this score first"),
-    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", help="binarise masks above this (default: the weights file's, else 0.5)"),
+    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", callback=_open_unit, help="binarise masks above this (default: the weights file's, else 0.5)"),
     device: str = typer.Option("auto", "--device"),
 ) -> None:
     """Mask / box AP (COCOeval), per class, and a precision-recall curve over confidence thresholds."""
-    from semslam_plugins.yolact.detect import DetectOptions, model_mask_threshold
-    from semslam_plugins.yolact.evaluate import evaluate
+    from semslam_plugins.yolact.evaluate import eval_options, evaluate
     from semslam_plugins.yolact.train import pick_device
     from semslam_plugins.yolact.weights import load_weights
 
@@ -113,8 +119,7 @@ def evaluate_cmd(
     with user_errors():
         model = load_weights(weights, pick_device(device))
         with console.status("evaluating") as status:
-            opts = DetectOptions(score_threshold=score_threshold, top_k=50, mask_threshold=mask_threshold or model_mask_threshold(model))
-            m = evaluate(model, data_dir, out, opts=opts, progress=lambda i, n: status.update(f"image {i}/{n}"))
+            m = evaluate(model, data_dir, out, opts=eval_options(model, score_threshold, mask_threshold), progress=lambda i, n: status.update(f"image {i}/{n}"))
     t = Table(title=f"{weights.name} on {data_dir}")
     for col in ("class", "instances", "mask AP", "mask AP50", "box AP", "box AP50"):
         t.add_column(col)
@@ -137,7 +142,7 @@ def export(
     out: Path = typer.Argument(..., help="inference weights file to write"),
     half: bool = typer.Option(True, "--half/--full", help="store fp16 tensors"),
     metrics: Optional[Path] = typer.Option(None, "--metrics", help="an eval metrics.json to record in the file"),
-    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", help="record this mask threshold as the model's own (chosen on validation data)"),
+    mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", callback=_open_unit, help="record this mask threshold as the model's own (chosen on validation data)"),
 ) -> None:
     """Write compact inference weights (no training-only head, fp16 by default)."""
     import torch
@@ -156,8 +161,6 @@ def export(
             model = load_weights(checkpoint)
             meta = dict(getattr(model, "meta", {}))
     if mask_threshold is not None:
-        if not 0.0 < mask_threshold < 1.0:
-            raise typer.BadParameter(f"--mask-threshold {mask_threshold}: expected a value between 0 and 1")
         meta["mask_threshold"] = float(mask_threshold)
     if metrics is not None:
         m = json.loads(metrics.read_text())

@@ -47,12 +47,15 @@ class DetectOptions:
     mask_threshold: float = 0.5  # binarise sigmoid(mask) above this (official value; see model_mask_threshold)
 
 
-def model_mask_threshold(model: Yolact, default: float = 0.5) -> float:
-    """The mask threshold a weights file recommends (``meta["mask_threshold"]``), else ``default``.
+def model_mask_threshold(model: Yolact, given: float | None = None) -> float:
+    """``given`` when set, else the mask threshold the model's weights file recommends
+    (``meta["mask_threshold"]``), else the official 0.5.
 
     A threshold chosen on validation data travels with the model it was chosen for.
     """
-    return float(dict(getattr(model, "meta", {}) or {}).get("mask_threshold", default))
+    if given is not None:
+        return float(given)
+    return float(dict(getattr(model, "meta", {}) or {}).get("mask_threshold", 0.5))
 
 
 def detect_one(out: dict[str, torch.Tensor], b: int, opts: DetectOptions):

@@ -173,6 +173,12 @@ def plot_pr(curves: dict[str, list[dict[str, float]]], names: dict[str, str], pa
     return path
 
 
+def eval_options(model: Yolact, score_threshold: float = 0.0, mask_threshold: float | None = None) -> DetectOptions:
+    """Detection options for AP: candidates above 0.05, at most 50 per image, the model's own
+    mask threshold unless ``mask_threshold`` is given."""
+    return DetectOptions(conf_threshold=0.05, score_threshold=score_threshold, top_k=50, mask_threshold=model_mask_threshold(model, mask_threshold))
+
+
 def evaluate(
     model: Yolact,
     data_dir: str | Path,
@@ -186,7 +192,7 @@ def evaluate(
     idx = list(range(len(index))) if indices is None else list(indices)
     if not idx:
         raise EvaluationError(f"{index.path}: no images to evaluate")
-    opts = opts or DetectOptions(conf_threshold=0.05, score_threshold=0.0, top_k=50, mask_threshold=model_mask_threshold(model))
+    opts = opts or eval_options(model)
     results, per_image = _run(model, index, idx, opts, progress)
     coco = dict(index.coco)
     keep = {index.records[i].image_id for i in idx}

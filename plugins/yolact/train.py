@@ -258,14 +258,13 @@ def init_from(model: Yolact, path: str | Path) -> dict[str, list[str]]:
     For fine-tuning from another model: a changed class list or anchor set leaves the
     prediction layers freshly initialised, the backbone, FPN and protonet are reused.
     """
-    from semslam_plugins.yolact.weights import FORMAT, read_file
+    from semslam_plugins.yolact.weights import read_file, state_dict_of
 
-    obj = read_file(path)
-    state = obj["state_dict"] if obj.get("format") == FORMAT else obj
+    state = state_dict_of(read_file(path), str(path))
     own = model.state_dict()
     loaded, skipped = [], []
     for k, v in state.items():
-        if k in own and isinstance(v, torch.Tensor) and v.shape == own[k].shape:
+        if k in own and v.shape == own[k].shape:
             own[k] = v.to(own[k].dtype)
             loaded.append(k)
         else:
@@ -273,7 +272,8 @@ def init_from(model: Yolact, path: str | Path) -> dict[str, list[str]]:
     if not loaded:
         raise PluginError(f"--init {path}: no tensor matches this network by name and shape")
     model.load_state_dict(own)
-    fresh = [k for k in own if k not in set(loaded)]
+    done = set(loaded)
+    fresh = [k for k in own if k not in done]
     log.info("initialised %d tensors from %s; %d left fresh (%s)", len(loaded), path, len(fresh), ", ".join(fresh[:6]) + (" ..." if len(fresh) > 6 else ""))
     return {"loaded": loaded, "skipped": skipped, "fresh": fresh}
 

@@ -146,6 +146,17 @@ def read_file(path: str | Path) -> dict[str, Any]:
     return obj
 
 
+def state_dict_of(obj: dict[str, Any], source: str) -> dict[str, torch.Tensor]:
+    """The tensors of a file read by :func:`read_file`: a semslam file's state dict, or an
+    official checkpoint's (cleaned as the official loader cleans it)."""
+    if obj.get("format") == FORMAT:
+        return obj["state_dict"]
+    state = _clean_official(obj)
+    if not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsError(f"{source}: neither a semslam YOLACT file nor a bare state dict of tensors")
+    return state
+
+
 def load_weights(path: str | Path, device: str | torch.device = "cpu", input_size: int | None = None) -> Yolact:
     """Build the network a weights file describes, load it strictly, and return it in eval mode.
 
@@ -153,15 +164,12 @@ def load_weights(path: str | Path, device: str | torch.device = "cpu", input_siz
     """
     p = Path(path)
     obj = read_file(p)
+    state = state_dict_of(obj, str(p))
     if obj.get("format") == FORMAT:
         arch = YolactArch.from_dict(obj["arch"])
-        state = obj["state_dict"]
         if input_size:
             arch.input_size = int(input_size)
     else:
-        state = _clean_official(obj)
-        if not all(isinstance(v, torch.Tensor) for v in state.values()):
-            raise WeightsError(f"{p}: neither a semslam YOLACT file nor a bare state dict of tensors")
         arch = infer_arch(state, input_size)
     model = Yolact(arch)
     load_state_strict(model, state, str(p))
