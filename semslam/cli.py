@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -11,18 +10,10 @@ from typing import List, Optional
 import typer
 from rich.table import Table
 
-from semslam.cli_common import console, out_console, user_errors
+from semslam.cli_common import console, out_console, setup_logging, user_errors
 from semslam.errors import SemslamError
 
 app = typer.Typer(help="semslam: visual SLAM in dynamic scenes, with clean semantic maps, logged to Rerun.", no_args_is_help=True, add_completion=False)
-
-
-def _setup_logging(verbose: bool) -> None:
-    from rich.logging import RichHandler
-
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s", handlers=[RichHandler(console=console, show_path=False)], force=True)
-    for noisy in ("matplotlib", "PIL", "numba"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 @app.command()
@@ -42,7 +33,7 @@ def run(
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the pipeline on SOURCE and write the results folder (recording.rrd, trajectory.tum, metrics.json, ...)."""
-    _setup_logging(verbose)
+    setup_logging(verbose)
     from semslam.config import build_config
 
     overrides: dict = {"source": source, "detectors": detector, "odometry": odometry, "writers": writers, "out": out, "save_masks": save_masks or None}
@@ -114,7 +105,7 @@ def synth(
     storage: str = typer.Option("sqlite3", "--storage", help="ROS2 bag storage: sqlite3 or mcap."),
 ) -> None:
     """Write a synthetic dynamic sequence with ground truth, as a TUM folder or a ROS bag."""
-    _setup_logging(False)
+    setup_logging(False)
     from rich.progress import Progress
 
     from semslam.config import SyntheticOptions

@@ -6,6 +6,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import NoReturn
 
+import logging
+
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -17,6 +19,15 @@ out_console = Console()  # results (tables, JSON, what was written)
 
 #: exit status of a command stopped by a user error (bad input, bad option, missing file)
 USER_ERROR = 2
+
+
+def setup_logging(verbose: bool = False) -> None:
+    """Log records through rich on the error console (DEBUG with ``verbose``), chatty libraries at WARNING."""
+    from rich.logging import RichHandler
+
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(message)s", handlers=[RichHandler(console=console, show_path=False)], force=True)
+    for noisy in ("matplotlib", "PIL", "numba"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 def fail(e: BaseException, code: int = USER_ERROR) -> NoReturn:

@@ -37,12 +37,11 @@ def compare_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from semslam.cli import _setup_logging
-    from semslam.cli_common import console, out_console, user_errors
+    from semslam.cli_common import console, out_console, setup_logging, user_errors
     from semslam.compare import compare
     from semslam.pipeline import default_out_dir
 
-    _setup_logging(verbose)
+    setup_logging(verbose)
     out_dir = out or default_out_dir().with_name(default_out_dir().name.replace("run-", "compare-"))
     overrides: dict = {}
     if seed is not None:

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+
 from semslam.cli_common import console, out_console, user_errors
 
 

@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from semslam.cli_common import console, out_console, user_errors
+from semslam.cli_common import console, out_console, setup_logging, user_errors
 
 vocab_app = typer.Typer(help="ORB vocabularies (DBoW2 text format, as ORB-SLAM2/3 read them): build one from images, check a file.", no_args_is_help=True)
 
@@ -26,15 +26,13 @@ def build(
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Build an ORB vocabulary from IMAGES_OR_FOLDERS and write it to OUT."""
-    from semslam.cli import _setup_logging
     from semslam.vocab import build_vocabulary, collect_images
 
-    _setup_logging(verbose)
-    err = console
+    setup_logging(verbose)
     with user_errors():
         images = collect_images(inputs, max_images)
-        err.print(f"[bold]vocab[/] {len(images)} images, k={k}, L={levels}, {features} features per image")
-        rep = build_vocabulary(out, images, k=k, levels=levels, features=features, max_descriptors=max_descriptors, seed=seed, progress=lambda msg: err.print(f"[bold]vocab[/] {msg}"))
+        console.print(f"[bold]vocab[/] {len(images)} images, k={k}, L={levels}, {features} features per image")
+        rep = build_vocabulary(out, images, k=k, levels=levels, features=features, max_descriptors=max_descriptors, seed=seed, progress=lambda msg: console.print(f"[bold]vocab[/] {msg}"))
     out_console.print(f"wrote {rep.path}: {rep.words} words ({rep.nodes} nodes, k={rep.k}, L={rep.levels}) from {rep.descriptors} descriptors of {rep.images} images in {rep.seconds:.1f} s; sha256 {rep.sha256[:16]}")
 
 
