@@ -75,14 +75,13 @@ TUNE = [
 
 
 def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, int], movers: dict | None = None) -> tuple[CachedSource, str]:
+    from semslam.compare import CachedSource  # frames read once, every run gets its own copy
     from semslam.config import SourceOptions, SyntheticOptions
 
     if name == "7scenes":
         from semslam.datasets.tum import TumSequence
 
         seq = TumSequence(SEVEN_SCENES, SourceOptions(frames=frames))
-        from semslam.compare import CachedSource  # frames read once, every run gets its own copy
-
         return CachedSource.read(seq), "none"
     from semslam.datasets.synthetic import SyntheticSequence
 
@@ -96,8 +95,6 @@ def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, i
     else:
         raise SystemExit(f"unknown scene {name!r}; scenes: 7scenes, movers-none, movers-oracle, loop")
     seq = SyntheticSequence(opts)
-    from semslam.compare import CachedSource  # frames read once, every run gets its own copy
-
     return CachedSource.read(seq), detector
 
 

@@ -60,6 +60,7 @@ def _import_plugin() -> None:
 
 
 def load_scene(name: str, frames: int, people: int, seed: int) -> CachedSource:
+    from semslam.compare import CachedSource  # frames read once, every run gets its own copy
     from semslam.config import SourceOptions, SyntheticOptions
     from semslam.datasets.tum import TumSequence
 
@@ -69,15 +70,11 @@ def load_scene(name: str, frames: int, people: int, seed: int) -> CachedSource:
             from semslam_orbslam3.scenes import CarriedBoard
 
             seq = CarriedBoard(seq)
-        from semslam.compare import CachedSource  # frames read once, every run gets its own copy
-
         return CachedSource.read(seq)
     if name == "people":
         from semslam.datasets.synthetic import SyntheticSequence
 
         seq = SyntheticSequence(SyntheticOptions(seed=seed, frames=frames, people=people, background=str(SEVEN_SCENES)))
-        from semslam.compare import CachedSource  # frames read once, every run gets its own copy
-
         return CachedSource.read(seq)
     raise SystemExit(f"unknown scene {name!r}; scenes: 7scenes, board, people")
 
