@@ -455,3 +455,74 @@ def test_depth_change_seeds_grow_to_the_whole_mover():
     assert seeds.scores()["precision"] > 0.95 and seeds.scores()["recall"] < 0.4
     assert final.scores()["recall"] > 0.95 and final.scores()["precision"] > 0.6
     assert final.fp / (final.fp + final.tn) < 0.02
+
+
+# -- the compiled kernels against plain numpy ------------------------------------------------
+
+
+def test_classify_kernel_matches_the_numpy_definition():
+    from semslam_plugins.lk_vibe import kernels
+
+    rng = np.random.default_rng(3)
+    C, N, H, W = 3, 20, 17, 23
+    img = rng.integers(0, 256, (C, H, W), dtype=np.uint8)
+    samples = np.clip(img[:, None].astype(int) + rng.integers(-40, 41, (C, N, H, W)), 0, 255).astype(np.uint8)
+    thr = rng.integers(1, 256, (H, W), dtype=np.uint8)
+    valid = rng.random((H, W)) > 0.2
+    unit = rng.random((C, H, W)).astype(np.float32)
+    unit /= np.linalg.norm(unit, axis=0)
+    homogeneous = rng.random((H, W)) > 0.5
+    dmax2 = 400.0
+    out = np.empty((H, W), bool)
+    kernels.classify(samples, img, thr, 2, valid, unit, homogeneous, dmax2, out)
+    dist = np.abs(samples.astype(int) - img[:, None].astype(int)).sum(axis=0)  # (N, H, W) L1 over channels
+    bg = (dist < thr[None].astype(int)).sum(axis=0) >= 2
+    x = img.astype(np.float64)
+    xu = (x * unit).sum(axis=0)
+    distorted = ((x * x).sum(axis=0) - xu * xu > dmax2) & homogeneous
+    expected = ~(bg & ~distorted) & valid
+    assert 0.2 < expected.mean() < 0.8  # both verdicts occur
+    np.testing.assert_array_equal(out, expected)
+    kernels.classify(samples, img, thr, 2, np.zeros((0, 0), bool), np.zeros((0, 0, 0), np.float32), homogeneous, dmax2, out)
+    np.testing.assert_array_equal(out, ~bg)
+
+
+def test_update_and_gather_kernels_match_fancy_indexing():
+    from semslam_plugins.lk_vibe import kernels
+
+    rng = np.random.default_rng(4)
+    C, NHW, HW = 3, 60, 15
+    model = rng.integers(0, 256, (C, NHW), dtype=np.uint8)
+    img = rng.integers(0, 256, (C, HW), dtype=np.uint8)
+    allowed = rng.random(HW) > 0.3
+    inhibit = rng.random(HW) > 0.7
+    pix = rng.choice(HW, 10, replace=False)
+    pos = rng.choice(NHW, 10, replace=False)
+    expected = model.copy()
+    keep = allowed[pix] & ~inhibit[pix]
+    expected[:, pos[keep]] = img[:, pix[keep]]
+    kernels.update(model, img, allowed, pix, pos, inhibit)
+    np.testing.assert_array_equal(model, expected)
+    idx = rng.integers(0, NHW, 40)
+    out = np.empty((C, 40), np.uint8)
+    kernels.gather_columns(model, idx, out)
+    np.testing.assert_array_equal(out, model[:, idx])
+
+
+def test_depth_change_kernel_flags_points_the_past_frame_saw_behind():
+    from semslam_plugins.lk_vibe import kernels
+
+    H, W = 30, 40
+    K = np.array([[40.0, 0, 20], [0, 40.0, 15], [0, 0, 1]])
+    z = np.full((H, W), 3.0, np.float32)
+    z[10:20, 10:20] = 1.0  # a box that moved in
+    z[0, 0] = 0.0  # invalid depth
+    past = np.full((H, W), 3.0, np.float32)  # the past frame saw the wall everywhere
+    out = np.empty((H, W), bool)
+    t = np.array([0.1, 0.0, 0.0])  # the camera moved 10 cm along x
+    kernels.depth_change(z, past, K, np.eye(3), t, 0.05, 0.03, out)
+    assert out[10:20, 10:20].all()
+    assert not out[z > 2].any()
+    past[:] = 0.5  # something nearer hid everything in the past: no evidence
+    kernels.depth_change(z, past, K, np.eye(3), t, 0.05, 0.03, out)
+    assert not out.any()

@@ -42,6 +42,7 @@ from semslam import hookimpl
 from semslam.config import validate_options
 from semslam.types import DynamicMask, Frame
 
+from . import kernels
 from .config import KNNConfig, LKViBeConfig, MOG2Config, PlainViBeConfig
 from .motion import GlobalMotion, MotionEstimator, coverage, gather_index, mask_through, max_corner_displacement, warp_into
 from .vibe import ViBe, ViBePlus, ViBeResult
@@ -91,7 +92,6 @@ class LKViBeDetector:
         self._A = np.eye(3)  # model grid -> current frame
         self._history: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []  # (past image, past depth, past -> current camera)
         self._prev_depth_small: np.ndarray | None = None  # the previous depth at the processing resolution
-        self._rays: np.ndarray | None = None  # normalised pixel rays of the processing grid
         self._size: tuple[int, int] | None = None
         self.frames = 0
         self.last: dict[str, Any] = {}  # the latest frame's intermediates, for tests and tools
@@ -324,27 +324,16 @@ class LKViBeDetector:
         slightly wrong pose.
         """
         cfg = self.cfg
-        h, w = z.shape
-        if self._rays is None or self._rays.shape[1:] != (h, w) or not np.allclose(self._rays_K, K):
-            ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-            self._rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)])
-            self._rays_K = K.copy()
-        R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
-        Rt = R.T
-        # P = R^T (z * ray - t): the point in the past camera
-        P = np.einsum("ij,jhw->ihw", Rt, self._rays) * z[None] - (Rt @ t)[:, None, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / P[2]
-            mx = (K[0, 0] * P[0] * inv + K[0, 2]).astype(np.float32)
-            my = (K[1, 1] * P[1] * inv + K[1, 2]).astype(np.float32)
+        R, t = T[:3, :3], T[:3, 3]
         k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
         far = np.where(past_z > 0, past_z, np.float32(1e4)).astype(np.float32)
         zmin = cv2.erode(far, k)
-        pmin = cv2.remap(zmin, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        zp = P[2]
-        ok = (z > 0) & (zp > 0)
-        margin = cfg.change_abs_m + cfg.change_rel * zp
-        return ok & (pmin > zp + margin) & (pmin < 1e4)
+        out = np.empty(z.shape, bool)
+        kernels.depth_change(
+            np.ascontiguousarray(z, np.float32), zmin, np.asarray(K, np.float64), np.ascontiguousarray(R.T, np.float64),
+            np.asarray(R.T @ t, np.float64), float(cfg.change_abs_m), float(cfg.change_rel), out,
+        )
+        return out
 
     def _depth_at(self, pts: np.ndarray, sx: float) -> np.ndarray | None:
         d = self._prev_depth

@@ -27,10 +27,14 @@ import numpy as np
 
 from semslam.errors import PluginError
 
+from . import kernels
 from .config import ViBeConfig, ViBePlusConfig
 
 log = logging.getLogger(__name__)
 
+_NO_MASK = np.zeros((0, 0), bool)  # "no mask" for the compiled kernels
+_NO_UNIT = np.zeros((0, 0, 0), np.float32)
+_NO_FLAT = np.zeros(0, bool)
 _NEIGHBOURS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int64)
 
 
@@ -166,10 +170,7 @@ class ViBe:
             self._build_tables(H, W)
         N = self.cfg.n_samples
         self.samples = np.empty((C, N, H, W), np.uint8)
-        self._tile = np.empty((N * H, W), np.uint8)  # scratch buffers of the matching step
-        self._diff = np.empty((N * H, W), np.uint8)
-        self._dist = np.empty((N * H, W), np.uint8)
-        self._matchbuf = np.empty((N * H, W), np.uint8)
+        self._tile = np.empty((N * H, W), np.uint8)  # scratch buffer of the sample statistics
         self.samples.reshape(C, N, H * W)[:] = img.reshape(C, H * W)[:, self._init_idx]
         self._reset_state(H, W)
         self.frames = 0
@@ -180,11 +181,7 @@ class ViBe:
     def _set_threshold(self, thr: np.ndarray) -> None:
         if thr.dtype != np.uint8:
             thr = np.clip(np.rint(thr), 1, 255).astype(np.uint8)
-        self.threshold = thr  # per-pixel, in distance units
-        N, (H, W) = self.cfg.n_samples, thr.shape
-        if getattr(self, "_thr_tiled", None) is None or self._thr_tiled.shape != (N * H, W):
-            self._thr_tiled = np.empty((N * H, W), np.uint8)
-        np.copyto(self._thr_tiled.reshape(N, H, W), thr[None])
+        self.threshold = np.ascontiguousarray(thr)  # per-pixel, in distance units
 
     def _build_tables(self, H: int, W: int) -> None:
         rng, N, HW = self._rng, self.cfg.n_samples, H * W
@@ -209,24 +206,11 @@ class ViBe:
 
     # -- per frame --------------------------------------------------------------------------
 
-    def _match(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-pixel count of matching samples (x255) and the 255/0 match stack ``(N*H, W)``."""
-        C, H, W = img.shape
-        N = self.cfg.n_samples
-        tile = self._tile.reshape(N, H, W)
-        dist = self._dist
-        for c in range(C):
-            np.copyto(tile, img[c][None])
-            cv2.absdiff(self.samples[c].reshape(N * H, W), self._tile, dst=dist if c == 0 else self._diff)
-            if c:
-                cv2.add(dist, self._diff, dst=dist)  # saturates at 255 > any threshold
-        match = cv2.compare(dist, self._thr_tiled, cv2.CMP_LT, dst=self._matchbuf)
-        count = cv2.reduce(match.reshape(N, H * W), 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S).reshape(H, W)
-        return count, match
-
-    def _classify(self, img: np.ndarray) -> np.ndarray:
-        count, _ = self._match(img)
-        return count < 255 * self.cfg.min_matches
+    def _classify(self, img: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+        """Foreground: fewer than ``#min`` samples within the pixel's threshold (False outside ``valid``)."""
+        out = np.empty(self.shape, bool)
+        kernels.classify(self.samples, img, self.threshold, self.cfg.min_matches, _NO_MASK if valid is None else valid, _NO_UNIT, _NO_MASK, 0.0, out)
+        return out
 
     def apply(self, image: np.ndarray, valid: np.ndarray | None = None) -> ViBeResult:
         """Segment one frame and update the model.
@@ -240,9 +224,7 @@ class ViBe:
             empty = np.zeros(self.shape, bool)
             return ViBeResult(empty, empty.copy(), empty.copy())
         self._image = image
-        fg = self._classify(img)
-        if valid is not None:
-            fg &= valid
+        fg = self._classify(img, valid)
         res = self._masks(img, fg, valid)
         self._update(img, ~res.updating, res.updating)
         self.frames += 1
@@ -258,18 +240,10 @@ class ViBe:
         flat_allowed = allowed.reshape(-1)
         flat_img = img.reshape(C, -1)
         model = self.samples.reshape(C, -1)
-        keep = flat_allowed[page.self_pix]
-        pix, pos = page.self_pix[keep], page.self_pos[keep]
-        for c in range(C):
-            model[c][pos] = flat_img[c][pix]
+        kernels.update(model, flat_img, flat_allowed, page.self_pix, page.self_pos, _NO_FLAT)
         if page.nb_pix.size:
-            keep = flat_allowed[page.nb_pix]
             inhibit = self._inhibit_diffusion(img, allowed, no_update)
-            if inhibit is not None:
-                keep &= ~inhibit.reshape(-1)[page.nb_pix]
-            pix, pos = page.nb_pix[keep], page.nb_pos[keep]
-            for c in range(C):
-                model[c][pos] = flat_img[c][pix]
+            kernels.update(model, flat_img, flat_allowed, page.nb_pix, page.nb_pos, _NO_FLAT if inhibit is None else inhibit.reshape(-1))
 
     def _inhibit_diffusion(self, img: np.ndarray, allowed: np.ndarray, no_update: np.ndarray) -> np.ndarray | None:
         return None
@@ -318,7 +292,6 @@ class ViBe:
         """Reset the per-pixel state at ``sel`` (an index into ``H x W`` arrays)."""
         value = np.uint8(np.clip(np.rint(self._base_threshold(self.cfg.radius)), 1, 255))
         self.threshold[sel] = value
-        self._thr_tiled.reshape(self.cfg.n_samples, *self.shape)[(slice(None), *sel)] = value
 
     def shift(self, dx: int, dy: int, image: np.ndarray) -> None:
         """Move the model by whole pixels: new(y, x) = old(y - dy, x - dx) (exact, no resampling).
@@ -361,7 +334,9 @@ class ViBe:
         C, N = self.samples.shape[:2]
         H, W = self.shape
         idx = np.where(valid, src_index, 0).reshape(-1)
-        self.samples = np.take(self.samples.reshape(C * N, H * W), idx, axis=1).reshape(C, N, H, W)
+        samples = np.empty_like(self.samples)
+        kernels.gather_columns(self.samples.reshape(C * N, H * W), idx, samples.reshape(C * N, H * W))
+        self.samples = samples
         for name in self._state_arrays():
             arr = getattr(self, name)
             setattr(self, name, np.take(arr.reshape(-1, H * W), idx, axis=1).reshape(arr.shape))
@@ -447,23 +422,20 @@ class ViBePlus(ViBe):
 
     # -- per frame --------------------------------------------------------------------------
 
-    def _classify(self, img: np.ndarray) -> np.ndarray:
-        count, _ = self._match(img)
-        bg = count >= 255 * self.cfg.min_matches
-        if self.cfg.color_distortion and self.channels == 3:
-            bg &= self._color_ok(img)
-        return ~bg
-
-    def _color_ok(self, img: np.ndarray) -> np.ndarray:
-        """Colour-distortion test (Kim et al.'s codebook measure): the distance of the pixel
-        colour x from the line through the origin and the model's mean colour v, i.e. a
-        chroma change that brightness alone does not explain. Applied where the samples are
-        homogeneous (spread at most radius_min), elsewhere the mean is not a colour."""
-        C, H, W = img.shape
-        x = img.reshape(C, -1).astype(np.float32)
-        xu = np.einsum("ij,ij->j", x, self.model_unit.reshape(C, -1))
-        dist2 = np.einsum("ij,ij->j", x, x) - xu * xu
-        return ~((dist2 > self.cfg.color_distortion_max**2).reshape(H, W) & self.homogeneous)
+    def _classify(self, img: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+        """ViBe's verdict, and where the samples are homogeneous (spread at most radius_min)
+        also the colour-distortion test (Kim et al.'s codebook measure): a background pixel
+        whose colour x lies farther than ``color_distortion_max`` from the line through the
+        origin and the model's mean colour (a chroma change that brightness alone does not
+        explain) is foreground. Elsewhere the mean of the samples is not a colour."""
+        if not (self.cfg.color_distortion and self.channels == 3):
+            return super()._classify(img, valid)
+        out = np.empty(self.shape, bool)
+        kernels.classify(
+            self.samples, img, self.threshold, self.cfg.min_matches, _NO_MASK if valid is None else valid,
+            self.model_unit, self.homogeneous, float(self.cfg.color_distortion_max) ** 2, out,
+        )
+        return out
 
     def _masks(self, img: np.ndarray, fg: np.ndarray, valid: np.ndarray | None) -> ViBeResult:
         cfg = self.cfg

@@ -1,0 +1,130 @@
+"""Compiled per-pixel loops of lk_vibe (numba): the parts that numpy and OpenCV can only do
+as several full passes over the image or the sample stack.
+
+* :func:`classify`: ViBe's match count (one pass over the sample stack, vectorised along
+  each row) and ViBe+'s colour-distortion test on the background verdicts;
+* :func:`update`: the random conservative update of one precomputed page (self update and
+  diffusion) restricted to the allowed pixels;
+* :func:`gather_columns`: the model resampling of a full re-warp;
+* :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its depth test.
+
+All loops are single-threaded and release the GIL (``nogil``), so another thread of the run
+(odometry, mapping) can work meanwhile. Compiled code is cached next to this file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = {"cache": True, "nogil": True, "fastmath": False, "boundscheck": False}
+
+
+@njit(**_JIT)
+def classify(
+    samples: np.ndarray,  # (C, N, H, W) uint8
+    img: np.ndarray,  # (C, H, W) uint8
+    thr: np.ndarray,  # (H, W) uint8, matching threshold in L1 units over the channels
+    min_matches: int,
+    valid: np.ndarray,  # (H, W) bool, or a (0, 0) array for "all valid"
+    unit: np.ndarray,  # (C, H, W) float32 mean-colour direction, or (0, 0, 0): no distortion test
+    homogeneous: np.ndarray,  # (H, W) bool
+    distortion_max2: float,
+    out: np.ndarray,  # (H, W) bool: foreground
+) -> None:
+    C, N, H, W = samples.shape
+    check_valid = valid.shape[0] == H
+    distortion = unit.shape[0] == C
+    count = np.zeros(W, np.int16)
+    dist = np.zeros(W, np.int16)
+    for y in range(H):
+        # row by row, sample by sample: straight loops over x that the compiler vectorises
+        count[:] = 0
+        t = thr[y]
+        for k in range(N):
+            dist[:] = 0
+            for c in range(C):
+                s = samples[c, k, y]
+                im = img[c, y]
+                for x in range(W):
+                    dist[x] += abs(np.int16(s[x]) - np.int16(im[x]))
+            for x in range(W):
+                count[x] += np.int16(dist[x] < np.int16(t[x]))
+        for x in range(W):
+            fg = count[x] < min_matches
+            if check_valid and not valid[y, x]:
+                fg = False
+            elif not fg and distortion and homogeneous[y, x]:
+                xx = np.float32(0.0)
+                xu = np.float32(0.0)
+                for c in range(C):
+                    v = np.float32(img[c, y, x])
+                    xx += v * v
+                    xu += v * unit[c, y, x]
+                fg = xx - xu * xu > distortion_max2
+            out[y, x] = fg
+
+
+@njit(**_JIT)
+def update(
+    model: np.ndarray,  # (C, N*H*W) uint8, written in place
+    img: np.ndarray,  # (C, H*W) uint8
+    allowed: np.ndarray,  # (H*W,) bool
+    pix: np.ndarray,  # pixels drawn by the page
+    pos: np.ndarray,  # the model slot each of them writes
+    inhibit: np.ndarray,  # (H*W,) bool, or (0,): no inhibition
+) -> None:
+    C = model.shape[0]
+    check = inhibit.shape[0] == allowed.shape[0]
+    for i in range(pix.shape[0]):
+        p = pix[i]
+        if not allowed[p] or (check and inhibit[p]):
+            continue
+        q = pos[i]
+        for c in range(C):
+            model[c, q] = img[c, p]
+
+
+@njit(**_JIT)
+def gather_columns(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
+    """``out[r, p] = src[r, idx[p]]`` for 2-D ``src``."""
+    R = src.shape[0]
+    P = idx.shape[0]
+    for r in range(R):
+        for p in range(P):
+            out[r, p] = src[r, idx[p]]
+
+
+@njit(**_JIT)
+def depth_change(
+    z: np.ndarray,  # (H, W) float32 current depth, 0 = invalid
+    zmin: np.ndarray,  # (H, W) float32 past depth eroded (window minimum), 1e4 where unknown
+    K: np.ndarray,  # (3, 3) float64 intrinsics
+    Rt: np.ndarray,  # (3, 3) float64: current -> past rotation (R^T)
+    tp: np.ndarray,  # (3,) float64: R^T t
+    abs_m: float,
+    rel: float,
+    out: np.ndarray,  # (H, W) bool: the point moved in
+) -> None:
+    H, W = z.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    for y in range(H):
+        ry = (y - cy) / fy
+        for x in range(W):
+            d = z[y, x]
+            out[y, x] = False
+            if not d > 0:
+                continue
+            rx = (x - cx) / fx
+            # the point in the past camera: R^T (d * ray - t)
+            px = (Rt[0, 0] * rx + Rt[0, 1] * ry + Rt[0, 2]) * d - tp[0]
+            py = (Rt[1, 0] * rx + Rt[1, 1] * ry + Rt[1, 2]) * d - tp[1]
+            pz = (Rt[2, 0] * rx + Rt[2, 1] * ry + Rt[2, 2]) * d - tp[2]
+            if not pz > 0:
+                continue
+            u = int(np.floor(fx * px / pz + cx + 0.5))
+            v = int(np.floor(fy * py / pz + cy + 0.5))
+            if u < 0 or u >= W or v < 0 or v >= H:
+                continue
+            m = zmin[v, u]
+            out[y, x] = (m < 1e4) and (m > pz + abs_m + rel * pz)
