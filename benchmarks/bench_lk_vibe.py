@@ -112,6 +112,8 @@ def methods(args: argparse.Namespace, has_depth: bool) -> list[tuple[str, object
     out: list[tuple[str, object]] = []
     if has_depth:
         out.append(("lk_vibe, RGB-D", _WithDepth(LKViBeDetector({"process_scale": args.scale}))))
+        # ViBe+ run on every frame although depth growing makes the mask (its masks in the recording)
+        out.append(("lk_vibe, RGB-D, run_vibe=always", _WithDepth(LKViBeDetector({"process_scale": args.scale, "run_vibe": "always"}))))
     out += [
         ("lk_vibe, RGB only", LKViBeDetector({"process_scale": args.scale})),
         ("ViBe, no compensation", PlainViBeDetector({"process_scale": args.scale})),
@@ -164,13 +166,13 @@ def main() -> None:
     print(f"source {args.source}: {len(frames)} frames {args.width}x{args.height} (loaded in {load_s:.1f} s), dynamic pixels {100 * dyn:.1f}%")
     print(f"single thread (cv2.setNumThreads(1)), process_scale {args.scale}, scores over frames {args.skip}..{len(frames) - 1}")
     print("CPU ms/frame is the thread's CPU time (one core); wall ms is the median wall time\n")
-    header = f"{'method':30s} {'CPU ms/frame':>12s} {'fps (CPU)':>9s} {'wall ms':>8s} {'precision':>9s} {'recall':>7s} {'F1':>6s} {'IoU':>6s} {'FP rate':>8s}"
+    header = f"{'method':32s} {'CPU ms/frame':>12s} {'fps (CPU)':>9s} {'wall ms':>8s} {'precision':>9s} {'recall':>7s} {'F1':>6s} {'IoU':>6s} {'FP rate':>8s}"
     print(header)
     print("-" * len(header))
     for name, det in methods(args, has_depth):
         r = run(det, frames, args.skip)
         print(
-            f"{name:30s} {r['cpu_ms']:12.2f} {1e3 / r['cpu_ms']:9.1f} {r['wall_ms']:8.2f} "
+            f"{name:32s} {r['cpu_ms']:12.2f} {1e3 / r['cpu_ms']:9.1f} {r['wall_ms']:8.2f} "
             f"{r['precision']:9.3f} {r['recall']:7.3f} {r['f1']:6.3f} {r['iou']:6.3f} {100 * r['fp_rate']:7.2f}%"
         )
 

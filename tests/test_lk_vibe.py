@@ -319,36 +319,73 @@ def test_detectors_are_deterministic():
     assert all(np.array_equal(a, b) for a, b in zip(*outs))
 
 
-def test_hook_returns_a_mask_and_logs_intermediates():
+def _pan_rgbd(frames: int = 4):
     intr = Intrinsics(200.0, 200.0, 80.0, 60.0, 160, 120)
-    d = LKViBeDetector({"process_scale": 1.0})
-    log = FrameLog()
-    for i, f in enumerate(pan_sequence(frames=4, width=160, height=120)):
-        frame = Frame(i, i / 30, f.rgb, np.full((120, 160), 2.0, np.float32), intr)
+    for i, f in enumerate(pan_sequence(frames=frames, width=160, height=120)):
+        yield Frame(i, i / 30, f.rgb, np.full((120, 160), 2.0, np.float32), intr)
+
+
+@pytest.mark.parametrize("run_vibe", ["always", "auto"])
+def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
+    d = LKViBeDetector({"process_scale": 1.0, "run_vibe": run_vibe})
+    for frame in _pan_rgbd():
         log = FrameLog()
         ctx = FrameContext(run=None, frame=frame, log=log)  # type: ignore[arg-type]
         out = d.semslam_detect_dynamic(frame=frame, ctx=ctx)
     assert isinstance(out, DynamicMask) and out.detector == "lk_vibe" and out.mask.shape == (120, 160)
     paths = {item.path: item.kind for item in log.items}
-    for p, kind in {
+    vibe_masks = ("foreground", "segmentation", "updating")
+    expected = {
         "detectors/lk_vibe/tracks/inliers": "points2d",
         "detectors/lk_vibe/tracks/inliers_flow": "lines2d",
         "detectors/lk_vibe/tracks/outliers": "points2d",
         "detectors/lk_vibe/prev_compensated": "image",
-        "detectors/lk_vibe/foreground": "mask",
-        "detectors/lk_vibe/segmentation": "mask",
-        "detectors/lk_vibe/updating": "mask",
+        "detectors/lk_vibe/depth_moved_in": "mask",
+        "detectors/lk_vibe/depth_grown": "mask",
         "detectors/lk_vibe/final": "mask",
         "detectors/lk_vibe/inlier_ratio": "scalar",
         "detectors/lk_vibe/median_flow_px": "scalar",
         "detectors/lk_vibe/compensated": "scalar",
         "detectors/lk_vibe/ms": "scalar",
-    }.items():
+    }
+    if run_vibe == "always":
+        expected.update({f"detectors/lk_vibe/{m}": "mask" for m in vibe_masks})
+    for p, kind in expected.items():
         assert paths.get(p) == kind, p
+    if run_vibe == "auto":  # depth growing made the mask: ViBe+ was not run
+        assert d.last["status"] == "depth" and not any(f"detectors/lk_vibe/{m}" in paths for m in vibe_masks)
     # nothing is collected when recording is off
     off = FrameLog(enabled=False)
     d.semslam_detect_dynamic(frame=frame, ctx=FrameContext(run=None, frame=frame, log=off))  # type: ignore[arg-type]
     assert off.items == []
+
+
+def test_skipping_vibe_under_depth_growing_leaves_the_mask_unchanged():
+    frames = _parallax_frames()
+    masks = {}
+    for mode in ("always", "auto"):
+        d = LKViBeDetector({"process_scale": 1.0, "run_vibe": mode})
+        masks[mode] = [d.detect(img, depth, intr) for img, depth, _, intr in frames]
+        assert d.last["status"] == ("depth" if mode == "auto" else "compensated")
+    assert sum(m.sum() for m in masks["auto"]) > 0  # the mover is found
+    for a, b in zip(masks["always"], masks["auto"]):
+        np.testing.assert_array_equal(a, b)
+    # without depth, or when an option needs its verdicts, the auto mode runs ViBe+
+    for options, use_depth in (({}, False), ({"grow_support": 0.2}, True)):
+        d = LKViBeDetector({"process_scale": 1.0, **options})
+        for img, depth, _, intr in frames[:4]:
+            d.detect(img, depth if use_depth else None, intr if use_depth else None)
+        assert d.last["status"] in ("compensated", "direct") and d.last["vibe"] is not None
+    # depth that stops mid-run: the skipped ViBe+ model starts on the first frame without it
+    d = LKViBeDetector({"process_scale": 1.0})
+    for img, depth, _, intr in frames[:4]:
+        d.detect(img, depth, intr)
+    assert d.last["status"] == "depth"
+    img = frames[4][0]
+    d.detect(img)
+    assert d.last["status"] == "initialised"
+    d.detect(frames[5][0])
+    assert d.last["status"] in ("compensated", "direct")
 
 
 def test_options_are_validated():

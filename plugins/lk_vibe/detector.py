@@ -93,6 +93,7 @@ class LKViBeDetector:
         self._history: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []  # (past image, past depth, past -> current camera)
         self._prev_depth_small: np.ndarray | None = None  # the previous depth at the processing resolution
         self._size: tuple[int, int] | None = None
+        self._vibe_live = True  # the ViBe+ model followed the frames up to the previous one
         self.frames = 0
         self.last: dict[str, Any] = {}  # the latest frame's intermediates, for tests and tools
 
@@ -136,41 +137,57 @@ class LKViBeDetector:
             log.info("lk_vibe: frame %d: global motion unknown (%d tracks), background model restarted", self.frames, len(gm.p0))
             self.vibe.initialise(img)
             self._A = np.eye(3)
+            self._vibe_live = True
             self._remember(img, grey, depth, dproc)
             empty = np.zeros(rgb.shape[:2], bool)
             self.last = {"status": "restarted", "motion": gm, "final": empty, "img": img}
             self.frames += 1
             return empty
-        self._A = gm.H @ self._A
-        rebased, model_img = self._maybe_rebase(img, size)
-
-        # 2. Algorithm 1: use the frame directly when the model grid and the frame agree
-        shift = max_corner_displacement(self._A, *size)
-        compensated = shift / sx >= cfg.static_flow_px
-        if compensated:
-            if model_img is None:
-                model_img = warp_into(img, self._A, size)
-            valid = coverage(self._A, size)
-        else:
-            model_img, valid = img, None
-
-        # 3. ViBe+ on the stationary view
-        res = self.vibe.apply(model_img, valid)
-
-        # 4. back to the current frame, plus the moving tracks
-        if compensated:
-            both = mask_through(res.segmentation.view(np.uint8) | (res.foreground.view(np.uint8) << 1), self._A)
-            seg, fg = (both & 1).view(bool), (both >> 1).view(bool)
-        else:
-            seg, fg = res.segmentation, res.foreground
-        final = seg
-        vetoed = 0
+        # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
         new = None
         if self._history and dproc is not None and self._history[0][1] is not None:
             new = self._depth_change(dproc, self._history[0][1], K, self._history[0][2])
         growing = cfg.depth_grow and new is not None
-        if cfg.depth_veto and self._history and depth is not None and final.any() and (not growing or cfg.grow_vibe_px > 0):
+        need_vibe = cfg.run_vibe == "always" or not growing or cfg.grow_vibe_px > 0 or cfg.grow_support > 0
+
+        res = seg = fg = model_img = None
+        rebased, compensated, status = "", False, "depth"
+        if need_vibe and not self._vibe_live:  # ViBe+ was skipped: its model starts on this frame
+            self.vibe.initialise(img)
+            self._A = np.eye(3)
+            self._vibe_live = True
+            seg = fg = np.zeros(img.shape[:2], bool)
+            status = "initialised"
+        elif need_vibe:
+            self._A = gm.H @ self._A
+            rebased, model_img = self._maybe_rebase(img, size)
+
+            # 2. Algorithm 1: use the frame directly when the model grid and the frame agree
+            shift = max_corner_displacement(self._A, *size)
+            compensated = shift / sx >= cfg.static_flow_px
+            if compensated:
+                if model_img is None:
+                    model_img = warp_into(img, self._A, size)
+                valid = coverage(self._A, size)
+            else:
+                model_img, valid = img, None
+
+            # 3. ViBe+ on the stationary view
+            res = self.vibe.apply(model_img, valid)
+
+            # 4. back to the current frame, plus the moving tracks
+            if compensated:
+                both = mask_through(res.segmentation.view(np.uint8) | (res.foreground.view(np.uint8) << 1), self._A)
+                seg, fg = (both & 1).view(bool), (both >> 1).view(bool)
+            else:
+                seg, fg = res.segmentation, res.foreground
+            status = "compensated" if compensated else "direct"
+        else:  # depth growing alone makes the mask: ViBe+ would only be computed to be dropped
+            self._vibe_live = False
+        final = seg
+        vetoed = 0
+        if cfg.depth_veto and self._history and depth is not None and final is not None and final.any() and (not growing or cfg.grow_vibe_px > 0):
             past_img, _, T = self._history[0]
             final, vetoed = self._depth_veto(final, img, depth, K, past_img, T)
         grown = None
@@ -181,7 +198,7 @@ class LKViBeDetector:
                 h_, w_ = seeds.shape
                 okp = (px[:, 0] >= 0) & (px[:, 0] < w_) & (px[:, 1] >= 0) & (px[:, 1] < h_)
                 seeds[px[okp, 1], px[okp, 0]] = True
-            grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg)
+            grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg if seg is not None else None)
             if cfg.grow_vibe_px > 0:  # grow only near what ViBe+ sees changed (a mover's region reaching into furniture it touches)
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.grow_vibe_px + 1, 2 * cfg.grow_vibe_px + 1))
                 grown &= cv2.dilate(final.view(np.uint8), k).view(bool)
@@ -201,7 +218,7 @@ class LKViBeDetector:
             out = np.zeros_like(out)
 
         self.last = {
-            "status": "compensated" if compensated else "direct",
+            "status": status,
             "motion": gm,
             "rebased": rebased,
             "vibe": res,
@@ -400,6 +417,10 @@ class LKViBeDetector:
             log_.mask(f"{base}/foreground", res.foreground)
             log_.mask(f"{base}/segmentation", res.segmentation)
             log_.mask(f"{base}/updating", res.updating, label="not updated", color=(255, 200, 40))
+        if last.get("depth_new") is not None:
+            log_.mask(f"{base}/depth_moved_in", last["depth_new"], label="moved in", color=(255, 120, 40))
+        if last.get("grown") is not None:
+            log_.mask(f"{base}/depth_grown", last["grown"], label="grown", color=(200, 80, 255))
         if last.get("final") is not None:
             log_.mask(f"{base}/final", last["final"])
 
