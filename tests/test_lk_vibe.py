@@ -432,9 +432,10 @@ def test_baselines_run(name):
     assert all(m.dtype == bool and m.shape == (120, 160) for m in masks)
 
 
-def _parallax_frames(n: int = 40):
+def _parallax_frames(n: int = 40, square_z: float = 2.0, square_y: int = 30, band_top: int = 80):
     """Camera translating sideways over two depth layers (far wall at 4 m, a near band at
-    1 m): a homography explains one layer only. A square at 2 m moves on its own."""
+    1 m from row ``band_top`` down): a homography explains one layer only. A square at
+    ``square_z`` moves on its own."""
     import cv2
 
     h, w, f, tx = 120, 160, 200.0, 0.012  # 0.6 px/frame far, 2.4 px/frame near
@@ -445,16 +446,16 @@ def _parallax_frames(n: int = 40):
     frames = []
     for i in range(n):
         img = np.empty((h, w, 3), np.uint8)
-        for layer, z, rows in ((far, 4.0, slice(0, h)), (near, 1.0, slice(80, 120))):
+        for layer, z, rows in ((far, 4.0, slice(0, h)), (near, 1.0, slice(band_top, 120))):
             sx = 20 + f * tx * i / z
             crop = cv2.warpAffine(layer, np.float32([[1, 0, -sx], [0, 1, 0]]), (w, layer.shape[0]), flags=cv2.INTER_LINEAR)
             img[rows] = crop[: rows.stop - rows.start]
         depth = np.full((h, w), 4.0, np.float32)
-        depth[80:] = 1.0
+        depth[band_top:] = 1.0
         gt = np.zeros((h, w), bool)
-        ox, oy = 20 + (3 * i) % 110, 30
+        ox, oy = 20 + (3 * i) % 110, square_y
         img[oy : oy + 20, ox : ox + 20] = obj
-        depth[oy : oy + 20, ox : ox + 20] = 2.0
+        depth[oy : oy + 20, ox : ox + 20] = square_z
         gt[oy : oy + 20, ox : ox + 20] = True
         frames.append((img, depth, gt, intr))
     return frames
@@ -481,8 +482,9 @@ def test_depth_explains_parallax_that_the_homography_misses():
 def test_depth_change_seeds_grow_to_the_whole_mover():
     # compared with the previous frame only, the depth change marks the square's leading strip
     # (3 of its 20 px per frame); the depth-connected region grown from it is the whole square
+    # (without the static cut: the square's interior overlaps its own past position one frame back)
     frames = _parallax_frames()
-    d = LKViBeDetector({"process_scale": 1.0, "veto_gap": 1})
+    d = LKViBeDetector({"process_scale": 1.0, "veto_gap": 1, "grow_cut_static": False})
     final, seeds = MaskCounts(), MaskCounts()
     for i, (img, depth, gt, intr) in enumerate(frames):
         m = d.detect(img, depth, intr)
@@ -492,6 +494,24 @@ def test_depth_change_seeds_grow_to_the_whole_mover():
     assert seeds.scores()["precision"] > 0.95 and seeds.scores()["recall"] < 0.4
     assert final.scores()["recall"] > 0.95 and final.scores()["precision"] > 0.6
     assert final.fp / (final.fp + final.tn) < 0.02
+
+
+def test_confirmed_static_surfaces_are_cut_out_of_the_growing():
+    # the square slides along the top edge of the near band at the band's depth: one depth-connected region
+    frames = _parallax_frames(square_z=1.0, square_y=70, band_top=90)
+    scores = {}
+    for cut in (False, True):
+        # the tolerance covers the PnP error of this crafted scene (up to 3 cm along z over 5 frames)
+        d = LKViBeDetector({"process_scale": 1.0, "grow_cut_static": cut, "static_abs_m": 0.05})
+        counts = MaskCounts()
+        for i, (img, depth, gt, intr) in enumerate(frames):
+            m = d.detect(img, depth, intr)
+            if i >= 15:
+                counts.add(m, gt)
+        scores[cut] = counts.scores()
+    assert scores[False]["precision"] < 0.4  # the band comes with the square ...
+    # ... unless the past frame confirms it static (the 5 px rim dilation caps this small square's precision near 0.6)
+    assert scores[True]["precision"] > 0.55 and scores[True]["recall"] > 0.9
 
 
 # -- the compiled kernels against plain numpy ------------------------------------------------
@@ -555,11 +575,16 @@ def test_depth_change_kernel_flags_points_the_past_frame_saw_behind():
     z[10:20, 10:20] = 1.0  # a box that moved in
     z[0, 0] = 0.0  # invalid depth
     past = np.full((H, W), 3.0, np.float32)  # the past frame saw the wall everywhere
-    out = np.empty((H, W), bool)
+    out, confirmed = np.empty((H, W), bool), np.empty((H, W), bool)
     t = np.array([0.1, 0.0, 0.0])  # the camera moved 10 cm along x
-    kernels.depth_change(z, past, K, np.eye(3), t, 0.05, 0.03, out)
+    kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
     assert out[10:20, 10:20].all()
     assert not out[z > 2].any()
+    seen = np.zeros((H, W), bool)  # wall pixels whose reprojection lands inside the past image
+    seen[:, 2:] = True  # x - 40 * 0.1 / 3 rounds into the image from x = 2 on
+    seen[0, 0] = False
+    wall = (z > 2) & seen
+    assert confirmed[wall].all() and not confirmed[10:20, 10:20].any() and not confirmed[0, 0]
     past[:] = 0.5  # something nearer hid everything in the past: no evidence
-    kernels.depth_change(z, past, K, np.eye(3), t, 0.05, 0.03, out)
-    assert not out.any()
+    kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
+    assert not out.any() and not confirmed.any()

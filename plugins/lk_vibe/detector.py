@@ -23,7 +23,10 @@ With depth and a rigid (PnP) motion, steps 4-5 are replaced by depth growing: ev
 is moved with its depth into the frame ``veto_gap`` back; where that frame saw farther
 than the point all around, the point was not there (it moved in). Those pixels and the
 moving tracks are seeds; the mask is the depth-connected regions holding seeds (not the
-large ones: floor, walls), dilated over the silhouette rim. Nothing present in the first
+large ones: floor, walls), dilated over the silhouette rim. Pixels whose depth that past
+frame confirms (a static surface) are cut out of the connectivity first, so a mover that
+touches a table does not take the table; the kept regions grow back a few pixels into
+their uncut regions. Nothing present in the first
 frame becomes a ghost, because nothing is compared with the background model.
 
 Tracking failure (too few tracks) restarts the background model on the current frame.
@@ -145,9 +148,10 @@ class LKViBeDetector:
             return empty
         # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
-        new = None
-        if self._history and dproc is not None and self._history[0][1] is not None:
-            new = self._depth_change(dproc, self._history[0][1], K, self._history[0][2])
+        new = confirmed = None
+        past = self._past(cfg.veto_gap)
+        if past is not None and dproc is not None and past[1] is not None:
+            new, confirmed = self._depth_change(dproc, past[1], K, past[2])
         growing = cfg.depth_grow and new is not None
         need_vibe = cfg.run_vibe == "always" or not growing or cfg.grow_vibe_px > 0 or cfg.grow_support > 0
 
@@ -187,8 +191,8 @@ class LKViBeDetector:
             self._vibe_live = False
         final = seg
         vetoed = 0
-        if cfg.depth_veto and self._history and depth is not None and final is not None and final.any() and (not growing or cfg.grow_vibe_px > 0):
-            past_img, _, T = self._history[0]
+        if cfg.depth_veto and past is not None and depth is not None and final is not None and final.any() and (not growing or cfg.grow_vibe_px > 0):
+            past_img, _, T = past
             final, vetoed = self._depth_veto(final, img, depth, K, past_img, T)
         grown = None
         if growing:
@@ -198,7 +202,8 @@ class LKViBeDetector:
                 h_, w_ = seeds.shape
                 okp = (px[:, 0] >= 0) & (px[:, 0] < w_) & (px[:, 1] >= 0) & (px[:, 1] < h_)
                 seeds[px[okp, 1], px[okp, 0]] = True
-            grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg if seg is not None else None)
+            cut = confirmed & ~seeds if cfg.grow_cut_static else None
+            grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg if seg is not None else None, cut)
             if cfg.grow_vibe_px > 0:  # grow only near what ViBe+ sees changed (a mover's region reaching into furniture it touches)
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.grow_vibe_px + 1, 2 * cfg.grow_vibe_px + 1))
                 grown &= cv2.dilate(final.view(np.uint8), k).view(bool)
@@ -235,6 +240,13 @@ class LKViBeDetector:
         self._remember(img, grey, depth, dproc)
         self.frames += 1
         return out
+
+    def _past(self, gap: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray] | None:
+        """(image, depth, past -> current camera) of the frame ``gap`` back, or of the oldest
+        one kept while fewer have been seen; None without history."""
+        if not self._history:
+            return None
+        return self._history[max(0, len(self._history) - gap)]
 
     def _chain_history(self, rigid: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Keep the last ``veto_gap`` frames with their camera motion to the current frame."""
@@ -302,10 +314,30 @@ class LKViBeDetector:
         d = np.asarray(d, np.float32)
         return np.where(np.isfinite(d), d, np.float32(0))
 
-    def _grow_in_depth(self, z: np.ndarray, seeds: np.ndarray, f: float = 1.0, support: np.ndarray | None = None) -> np.ndarray:
+    def _grow_in_depth(
+        self, z: np.ndarray, seeds: np.ndarray, f: float = 1.0, support: np.ndarray | None = None, cut: np.ndarray | None = None
+    ) -> np.ndarray:
         """The depth-connected regions (no depth step above ``grow_abs_m + grow_rel * z``
         between 4-neighbours) holding seeds on at least ``grow_min_seeds`` of the image, except regions
-        larger than ``grow_max_frac`` of the image (a floor or wall the seeds touch)."""
+        larger than ``grow_max_frac`` of the image (a floor or wall the seeds touch).
+
+        :param cut: pixels taken out of the connectivity (surfaces the past frame confirms as
+            static): a mover touching a table then no longer takes the table with it. The kept
+            regions grow back by up to ``grow_restore_px`` into their uncut regions (a mover's
+            parts that overlap its own past position).
+        """
+        cfg = self.cfg
+        if cut is None or not cut.any():
+            return self._regions(z, seeds, f, support)
+        out = self._regions(np.where(cut, np.float32(0), z), seeds, f, support)
+        if cfg.grow_restore_px > 0 and out.any():
+            r = cfg.grow_restore_px
+            near = cv2.dilate(out.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).view(bool)
+            out |= near & self._regions(z, seeds, f, support)
+        return out
+
+    def _regions(self, z: np.ndarray, seeds: np.ndarray, f: float, support: np.ndarray | None) -> np.ndarray:
+        """The seeded depth-connected regions of ``z`` (0 = no depth), see :meth:`_grow_in_depth`."""
         cfg = self.cfg
         thr = cfg.grow_abs_m + cfg.grow_rel * z
         m = z > 0
@@ -330,27 +362,34 @@ class LKViBeDetector:
             out &= lateral * lateral + (z - zs) ** 2 <= cfg.grow_radius_m**2
         return out
 
-    def _depth_change(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    def _depth_change(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per pixel, compare the current depth with a past frame through the rigid camera motion.
 
         Each pixel is moved with its depth into the past camera (``T``: past -> current) and
-        its predicted depth there is compared with the depth that frame measured in a small
-        window: a static point can be hidden in the past only by something nearer, so where
-        the past frame saw farther than the point everywhere in the window the point was not
-        there: it moved in (True in the returned mask). The window absorbs depth edges under a
-        slightly wrong pose.
+        its predicted depth there is compared with the depth that frame measured:
+
+        * *moved in*: a static point can be hidden in the past only by something nearer, so
+          where the past frame saw farther than the point everywhere in a small window
+          (``change_window``, which absorbs depth edges under a slightly wrong pose) the point
+          was not there: it moved in;
+        * *confirmed*: the past frame measured the point where it is now (within
+          ``static_abs_m + static_rel * depth``): a static surface, or a part of a mover that
+          overlaps its own past position.
+
+        :return: the two bool masks ``(moved_in, confirmed)``.
         """
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
-        far = np.where(past_z > 0, past_z, np.float32(1e4)).astype(np.float32)
-        zmin = cv2.erode(far, k)
-        out = np.empty(z.shape, bool)
+        past = np.ascontiguousarray(past_z, np.float32)
+        zmin = cv2.erode(np.where(past > 0, past, np.float32(1e4)).astype(np.float32), k)
+        moved_in, confirmed = np.empty(z.shape, bool), np.empty(z.shape, bool)
         kernels.depth_change(
-            np.ascontiguousarray(z, np.float32), zmin, np.asarray(K, np.float64), np.ascontiguousarray(R.T, np.float64),
-            np.asarray(R.T @ t, np.float64), float(cfg.change_abs_m), float(cfg.change_rel), out,
+            np.ascontiguousarray(z, np.float32), past, zmin, np.asarray(K, np.float64), np.ascontiguousarray(R.T, np.float64),
+            np.asarray(R.T @ t, np.float64), float(cfg.change_abs_m), float(cfg.change_rel),
+            float(cfg.static_abs_m), float(cfg.static_rel), moved_in, confirmed,
         )
-        return out
+        return moved_in, confirmed
 
     def _depth_at(self, pts: np.ndarray, sx: float) -> np.ndarray | None:
         d = self._prev_depth

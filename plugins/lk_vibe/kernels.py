@@ -6,7 +6,8 @@ as several full passes over the image or the sample stack.
 * :func:`update`: the random conservative update of one precomputed page (self update and
   diffusion) restricted to the allowed pixels;
 * :func:`gather_columns`: the model resampling of a full re-warp;
-* :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its depth test.
+* :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its two depth
+  tests (the point moved in; the past frame confirms a static surface).
 
 All loops are single-threaded and release the GIL (``nogil``), so another thread of the run
 (odometry, mapping) can work meanwhile. Compiled code is cached next to this file.
@@ -98,13 +99,17 @@ def gather_columns(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> None:
 @njit(**_JIT)
 def depth_change(
     z: np.ndarray,  # (H, W) float32 current depth, 0 = invalid
+    past: np.ndarray,  # (H, W) float32 past depth, 0 = invalid
     zmin: np.ndarray,  # (H, W) float32 past depth eroded (window minimum), 1e4 where unknown
     K: np.ndarray,  # (3, 3) float64 intrinsics
     Rt: np.ndarray,  # (3, 3) float64: current -> past rotation (R^T)
     tp: np.ndarray,  # (3,) float64: R^T t
     abs_m: float,
     rel: float,
-    out: np.ndarray,  # (H, W) bool: the point moved in
+    static_abs_m: float,
+    static_rel: float,
+    moved_in: np.ndarray,  # (H, W) bool out: the past frame saw farther than the point all around it
+    confirmed: np.ndarray,  # (H, W) bool out: the past frame saw the point where it is (a static surface)
 ) -> None:
     H, W = z.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -112,7 +117,8 @@ def depth_change(
         ry = (y - cy) / fy
         for x in range(W):
             d = z[y, x]
-            out[y, x] = False
+            moved_in[y, x] = False
+            confirmed[y, x] = False
             if not d > 0:
                 continue
             rx = (x - cx) / fx
@@ -127,4 +133,6 @@ def depth_change(
             if u < 0 or u >= W or v < 0 or v >= H:
                 continue
             m = zmin[v, u]
-            out[y, x] = (m < 1e4) and (m > pz + abs_m + rel * pz)
+            moved_in[y, x] = (m < 1e4) and (m > pz + abs_m + rel * pz)
+            q = past[v, u]
+            confirmed[y, x] = q > 0 and abs(q - pz) <= static_abs_m + static_rel * pz
