@@ -43,6 +43,25 @@ after 30 frames).
 With the defaults the backend costs ~31 ms of CPU per 640x480 frame on one
 thread (``threads: 1``, measured with ``time.process_time`` on the same
 loaded machine), i.e. ~32 frames/s.
+
+ICP's cost is iterations x registered points, and a deep room leaves many: on the
+synthetic loop at 640x480 (8 m range) the frame's 6 cm voxelisation keeps ~7,800
+points and registration took ~160 ms of CPU per frame. ``max_source_points``
+registers an even subset of them (the map still receives every point). Measured with
+the benchmark's ``run_backend`` (2-core machine shared with a training job, so the
+times are high; 7-Scenes 100 frames, detector ``none``; synthetic loop 90 frames
+640x480, ``oracle``):
+
+====================  =================  =====================
+max_source_points     7-Scenes ATE / ms  synthetic loop ATE / ms
+====================  =================  =====================
+0 (all)               1.06 cm / 27.6     1.15 cm / 90.4
+3000                  1.06 cm / 27.5     1.34 cm / 56.7
+2000                  1.05 cm / 27.8     1.54 cm / 42.5
+1500 (default)        1.00 cm / 23.1     1.37 cm / 34.0
+1200                  1.01 cm / 20.3     1.50 cm / 27.9
+1000                  1.05 cm / 17.9     1.56 cm / 25.3
+====================  =================  =====================
 """
 
 from __future__ import annotations
@@ -74,6 +93,7 @@ class KissICPOptions(ComponentOptions):
     threads: int = Field(0, ge=0)  # registration threads (0: all cores)
     min_points: int = Field(300, ge=3)  # fewer static points: coast on the constant-velocity model (tracking failure)
     max_step_m: float = Field(0.25, gt=0)  # a frame-to-frame jump larger than this counts as a failure and is rejected
+    max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
 
 
 class KissICPOdometry:
@@ -137,6 +157,9 @@ class KissICPOdometry:
         k = self._kiss
         frame = k.preprocessor.preprocess(pts, np.zeros(len(pts)), k.last_delta)
         source, frame_down = k.voxelize(frame)
+        cap = self.cfg.max_source_points
+        if cap and len(source) > cap:  # ICP's cost is iterations x points: an even subset of a deep room's points
+            source = source[np.linspace(0, len(source) - 1, cap).astype(np.int64)]
         sigma = k.adaptive_threshold.get_threshold()
         guess = k.last_pose @ k.last_delta
         if k.local_map.empty():
