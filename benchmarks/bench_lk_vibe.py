@@ -8,6 +8,7 @@ precision / recall / F1 / IoU accumulated over the frames after ``--skip``.
     python benchmarks/bench_lk_vibe.py --source synthetic --frames 60
     python benchmarks/bench_lk_vibe.py --source pan --frames 120 --width 640 --height 480
     python benchmarks/bench_lk_vibe.py --source path/to/tum_folder_with_masks
+    python benchmarks/bench_lk_vibe.py --seed 11 --people 2 --methods "lk_vibe, RGB-D" --lk-options '{"grow_cut_static": false}'
 
 Sources: ``synthetic`` (the project's rendered dynamic rooms), ``pan`` (a crafted
 textured pan with a moving square), or a TUM-layout folder with ``masks/`` (a folder
@@ -17,6 +18,7 @@ without masks is scored as fully static: only the false-positive rate is meaning
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -46,7 +48,7 @@ def load_frames(args: argparse.Namespace) -> list[tuple]:
         from semslam.config import SyntheticOptions
         from semslam.datasets.synthetic import SyntheticSequence
 
-        frames = SyntheticSequence(SyntheticOptions(seed=args.seed, frames=args.frames, width=args.width, height=args.height))
+        frames = SyntheticSequence(SyntheticOptions(seed=args.seed, frames=args.frames, width=args.width, height=args.height, people=args.people))
     else:
         from semslam.config import SourceOptions
         from semslam.datasets.tum import TumSequence
@@ -110,12 +112,13 @@ class _WithDepth:
 
 def methods(args: argparse.Namespace, has_depth: bool) -> list[tuple[str, object]]:
     out: list[tuple[str, object]] = []
+    lk = {"process_scale": args.scale, **json.loads(args.lk_options)}
     if has_depth:
-        out.append(("lk_vibe, RGB-D", _WithDepth(LKViBeDetector({"process_scale": args.scale}))))
+        out.append(("lk_vibe, RGB-D", _WithDepth(LKViBeDetector(lk))))
         # ViBe+ run on every frame although depth growing makes the mask (its masks in the recording)
-        out.append(("lk_vibe, RGB-D, run_vibe=always", _WithDepth(LKViBeDetector({"process_scale": args.scale, "run_vibe": "always"}))))
+        out.append(("lk_vibe, RGB-D, run_vibe=always", _WithDepth(LKViBeDetector({**lk, "run_vibe": "always"}))))
     out += [
-        ("lk_vibe, RGB only", LKViBeDetector({"process_scale": args.scale})),
+        ("lk_vibe, RGB only", LKViBeDetector(lk)),
         ("ViBe, no compensation", PlainViBeDetector({"process_scale": args.scale})),
         ("OpenCV MOG2", MOG2Detector({"process_scale": args.scale})),
         ("OpenCV KNN", KNNDetector({"process_scale": args.scale})),
@@ -155,6 +158,9 @@ def main() -> None:
     ap.add_argument("--scale", type=float, default=0.5, help="process_scale of the detectors")
     ap.add_argument("--skip", type=int, default=10, help="frames left out of the scores (model warm-up)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--people", type=int, default=2, help="synthetic source: people walking")
+    ap.add_argument("--lk-options", default="{}", help='JSON options of the lk_vibe rows, e.g. \'{"grow_cut_static": false}\'')
+    ap.add_argument("--methods", default="", help="';'-separated prefixes of the rows to run (default: all), e.g. 'lk_vibe, RGB-D;OpenCV'")
     args = ap.parse_args()
 
     cv2.setNumThreads(1)
@@ -169,7 +175,10 @@ def main() -> None:
     header = f"{'method':32s} {'CPU ms/frame':>12s} {'fps (CPU)':>9s} {'wall ms':>8s} {'precision':>9s} {'recall':>7s} {'F1':>6s} {'IoU':>6s} {'FP rate':>8s}"
     print(header)
     print("-" * len(header))
+    wanted = [m.strip() for m in args.methods.split(";") if m.strip()]
     for name, det in methods(args, has_depth):
+        if wanted and not any(name.startswith(w) for w in wanted):
+            continue
         r = run(det, frames, args.skip)
         print(
             f"{name:32s} {r['cpu_ms']:12.2f} {1e3 / r['cpu_ms']:9.1f} {r['wall_ms']:8.2f} "
