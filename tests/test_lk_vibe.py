@@ -588,3 +588,19 @@ def test_depth_change_kernel_flags_points_the_past_frame_saw_behind():
     past[:] = 0.5  # something nearer hid everything in the past: no evidence
     kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
     assert not out.any() and not confirmed.any()
+
+
+def test_continuity_kernel_matches_the_numpy_definition():
+    from semslam_plugins.lk_vibe import kernels
+
+    rng = np.random.default_rng(5)
+    z = rng.uniform(1.0, 1.2, (13, 17)).astype(np.float32)
+    z[rng.random(z.shape) < 0.1] = 0.0
+    out = np.empty(z.shape, bool)
+    kernels.continuity(z, 0.02, 0.1, out)
+    thr = 0.02 + 0.1 * z
+    m = z > 0
+    m[:, :-1] &= np.abs(z[:, 1:] - z[:, :-1]) <= thr[:, :-1]
+    m[:-1, :] &= np.abs(z[1:, :] - z[:-1, :]) <= thr[:-1, :]
+    assert 0.2 < m.mean() < 0.9
+    np.testing.assert_array_equal(out, m)

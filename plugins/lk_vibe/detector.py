@@ -339,10 +339,8 @@ class LKViBeDetector:
     def _regions(self, z: np.ndarray, seeds: np.ndarray, f: float, support: np.ndarray | None) -> np.ndarray:
         """The seeded depth-connected regions of ``z`` (0 = no depth), see :meth:`_grow_in_depth`."""
         cfg = self.cfg
-        thr = cfg.grow_abs_m + cfg.grow_rel * z
-        m = z > 0
-        m[:, :-1] &= np.abs(z[:, 1:] - z[:, :-1]) <= thr[:, :-1]
-        m[:-1, :] &= np.abs(z[1:, :] - z[:-1, :]) <= thr[:-1, :]
+        m = np.empty(z.shape, bool)
+        kernels.continuity(np.ascontiguousarray(z, np.float32), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
         count = np.bincount(labels[seeds & m], minlength=n)
         count[0] = 0

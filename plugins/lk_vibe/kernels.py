@@ -113,26 +113,49 @@ def depth_change(
 ) -> None:
     H, W = z.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    rx = np.empty(W)
+    for x in range(W):
+        rx[x] = (x - cx) / fx
     for y in range(H):
         ry = (y - cy) / fy
+        # R^T ray = a + rx * b, per row
+        ax, ay, az = Rt[0, 1] * ry + Rt[0, 2], Rt[1, 1] * ry + Rt[1, 2], Rt[2, 1] * ry + Rt[2, 2]
+        bx, by, bz = Rt[0, 0], Rt[1, 0], Rt[2, 0]
         for x in range(W):
             d = z[y, x]
             moved_in[y, x] = False
             confirmed[y, x] = False
             if not d > 0:
                 continue
-            rx = (x - cx) / fx
             # the point in the past camera: R^T (d * ray - t)
-            px = (Rt[0, 0] * rx + Rt[0, 1] * ry + Rt[0, 2]) * d - tp[0]
-            py = (Rt[1, 0] * rx + Rt[1, 1] * ry + Rt[1, 2]) * d - tp[1]
-            pz = (Rt[2, 0] * rx + Rt[2, 1] * ry + Rt[2, 2]) * d - tp[2]
+            pz = (az + rx[x] * bz) * d - tp[2]
             if not pz > 0:
                 continue
-            u = int(np.floor(fx * px / pz + cx + 0.5))
-            v = int(np.floor(fy * py / pz + cy + 0.5))
-            if u < 0 or u >= W or v < 0 or v >= H:
+            inv = 1.0 / pz
+            fu = fx * ((ax + rx[x] * bx) * d - tp[0]) * inv + cx + 0.5
+            fv = fy * ((ay + rx[x] * by) * d - tp[1]) * inv + cy + 0.5
+            if not (fu >= 0.0 and fu < W and fv >= 0.0 and fv < H):
                 continue
+            u, v = int(fu), int(fv)
             m = zmin[v, u]
             moved_in[y, x] = (m < 1e4) and (m > pz + abs_m + rel * pz)
             q = past[v, u]
             confirmed[y, x] = q > 0 and abs(q - pz) <= static_abs_m + static_rel * pz
+
+
+@njit(**_JIT)
+def continuity(z: np.ndarray, abs_m: float, rel: float, out: np.ndarray) -> None:
+    """``out[y, x]``: the pixel has depth and no step above ``abs_m + rel * z`` to its right
+    and lower neighbours (so 4-connected components of ``out`` are depth-continuous regions)."""
+    H, W = z.shape
+    for y in range(H):
+        for x in range(W):
+            d = z[y, x]
+            ok = d > 0
+            if ok:
+                t = abs_m + rel * d
+                if x + 1 < W and abs(z[y, x + 1] - d) > t:
+                    ok = False
+                elif y + 1 < H and abs(z[y + 1, x] - d) > t:
+                    ok = False
+            out[y, x] = ok
