@@ -580,14 +580,12 @@ def test_depth_change_kernel_flags_points_the_past_frame_saw_behind():
     kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
     assert out[10:20, 10:20].all()
     assert not out[z > 2].any()
-    seen = np.zeros((H, W), bool)  # wall pixels whose reprojection lands inside the past image
-    seen[:, 2:] = True  # x - 40 * 0.1 / 3 rounds into the image from x = 2 on
-    seen[0, 0] = False
-    wall = (z > 2) & seen
-    assert confirmed[wall].all() and not confirmed[10:20, 10:20].any() and not confirmed[0, 0]
+    # the wall is confirmed where the past frame saw it, and where its reprojection leaves the
+    # past image (x - 40 * 0.1 / 3 < -0.5 for x = 0: not seen, no evidence either way)
+    assert confirmed[z > 2].all() and not confirmed[10:20, 10:20].any() and not confirmed[0, 0]
     past[:] = 0.5  # something nearer hid everything in the past: no evidence
     kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
-    assert not out.any() and not confirmed.any()
+    assert not out.any() and not confirmed[:, 1:].any() and confirmed[1:, 0].all()  # column 0 leaves the past view
 
 
 def test_continuity_kernel_matches_the_numpy_definition():

@@ -92,7 +92,7 @@ class LKViBeConfig(_Model):
     grow_radius_m: float = Field(0.0, ge=0)  # grow at most about this far (3D) from the nearest seed (m; 0: whole regions; chosen)
     grow_vibe_px: int = Field(0, ge=0)  # grown pixels must lie within this distance of the (vetoed) ViBe+ mask (processing px; 0: off; see README)
     grow_support: float = Field(0.0, ge=0, le=1)  # a region needs ViBe+ foreground on this fraction of it (0: off; chosen)
-    grow_cut_static: bool = True  # take surfaces that the frame veto_gap back confirms (same depth through the rigid motion, within static_abs_m + static_rel * depth) out of the growing connectivity: a mover touching a table no longer takes the table (chosen)
+    grow_cut_static: bool = True  # take surfaces that the frame veto_gap back confirms (same depth through the rigid motion, within static_abs_m + static_rel * depth) or did not see (outside its view) out of the growing connectivity: a mover touching a table no longer takes the table (chosen)
     static_abs_m: float = Field(0.02, ge=0)  # ... the confirmation tolerance (chosen)
     static_rel: float = Field(0.01, ge=0)
     grow_restore_px: int = Field(4, ge=0)  # cut regions grow back this far into their uncut region (a mover's parts overlapping its own past; chosen)

@@ -24,9 +24,9 @@ is moved with its depth into the frame ``veto_gap`` back; where that frame saw f
 than the point all around, the point was not there (it moved in). Those pixels and the
 moving tracks are seeds; the mask is the depth-connected regions holding seeds (not the
 large ones: floor, walls), dilated over the silhouette rim. Pixels whose depth that past
-frame confirms (a static surface) are cut out of the connectivity first, so a mover that
-touches a table does not take the table; the kept regions grow back a few pixels into
-their uncut regions. Nothing present in the first
+frame confirms (a static surface) or did not see (newly in view) are cut out of the
+connectivity first, so a mover that touches a table does not take the table; the kept
+regions grow back a few pixels into their uncut regions. Nothing present in the first
 frame becomes a ghost, because nothing is compared with the background model.
 
 Tracking failure (too few tracks) restarts the background model on the current frame.
@@ -372,7 +372,8 @@ class LKViBeDetector:
           was not there: it moved in;
         * *confirmed*: the past frame measured the point where it is now (within
           ``static_abs_m + static_rel * depth``): a static surface, or a part of a mover that
-          overlaps its own past position.
+          overlaps its own past position; also where the point falls outside the past
+          frame's view (newly seen: no evidence of motion, and no seed can lie there).
 
         :return: the two bool masks ``(moved_in, confirmed)``.
         """

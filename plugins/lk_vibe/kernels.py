@@ -7,7 +7,7 @@ as several full passes over the image or the sample stack.
   diffusion) restricted to the allowed pixels;
 * :func:`gather_columns`: the model resampling of a full re-warp;
 * :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its two depth
-  tests (the point moved in; the past frame confirms a static surface).
+  tests (the point moved in; the past frame confirms a static surface or did not see it).
 
 All loops are single-threaded and release the GIL (``nogil``), so another thread of the run
 (odometry, mapping) can work meanwhile. Compiled code is cached next to this file.
@@ -109,7 +109,7 @@ def depth_change(
     static_abs_m: float,
     static_rel: float,
     moved_in: np.ndarray,  # (H, W) bool out: the past frame saw farther than the point all around it
-    confirmed: np.ndarray,  # (H, W) bool out: the past frame saw the point where it is (a static surface)
+    confirmed: np.ndarray,  # (H, W) bool out: the past frame saw the point where it is (a static surface), or could not see it (outside its view)
 ) -> None:
     H, W = z.shape
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -130,11 +130,13 @@ def depth_change(
             # the point in the past camera: R^T (d * ray - t)
             pz = (az + rx[x] * bz) * d - tp[2]
             if not pz > 0:
+                confirmed[y, x] = True  # behind the past camera: it could not see the point
                 continue
             inv = 1.0 / pz
             fu = fx * ((ax + rx[x] * bx) * d - tp[0]) * inv + cx + 0.5
             fv = fy * ((ay + rx[x] * by) * d - tp[1]) * inv + cy + 0.5
             if not (fu >= 0.0 and fu < W and fv >= 0.0 and fv < H):
+                confirmed[y, x] = True  # outside the past view: no evidence either way
                 continue
             u, v = int(fu), int(fv)
             m = zmin[v, u]
