@@ -62,6 +62,10 @@ max_source_points     7-Scenes ATE / ms  synthetic loop ATE / ms
 1200                  1.01 cm / 20.3     1.50 cm / 27.9
 1000                  1.05 cm / 17.9     1.56 cm / 25.3
 ====================  =================  =====================
+
+The pixel stride is given for a 640 px wide image and scales with the width: at
+320x240 a stride of 4 left ~4,800 points and KISS-ICP lost track on the synthetic
+loop (ATE 14.8 cm); with the scaled stride (2) it keeps 1.8 cm.
 """
 
 from __future__ import annotations
@@ -80,7 +84,7 @@ log = logging.getLogger(__name__)
 
 
 class KissICPOptions(ComponentOptions):
-    stride: int = Field(4, ge=1)  # keep every n-th pixel in rows and columns before lifting (4: 640x480 -> <= 19200 points)
+    stride: int = Field(4, ge=1)  # keep every n-th pixel in rows and columns of a 640 px wide image before lifting (4: 640x480 -> <= 19200 points); scaled with the width (320x240: 2)
     voxel_size: float = Field(0.04, gt=0)  # metres; kiss-icp map voxel (registration uses 1.5x, the map 0.5x of it)
     max_points_per_voxel: int = Field(1, ge=1)  # points kept per map voxel (indoor the map never leaves the range: more only slows ICP)
     min_range: float = Field(0.2, ge=0)  # metres; nearer depth is ignored
@@ -127,7 +131,8 @@ class KissICPOdometry:
 
     def points(self, frame, static_mask) -> np.ndarray:
         """Camera-frame points (N, 3) of the static, in-range pixels on the stride grid."""
-        pts, _, _ = backproject(frame.depth, frame.intrinsics, static_mask, stride=self.cfg.stride, depth_min=self.cfg.min_range, depth_max=self.cfg.max_range)
+        stride = max(1, round(self.cfg.stride * frame.depth.shape[1] / 640))  # the same point density at any image size
+        pts, _, _ = backproject(frame.depth, frame.intrinsics, static_mask, stride=stride, depth_min=self.cfg.min_range, depth_max=self.cfg.max_range)
         return pts
 
     @hookimpl
