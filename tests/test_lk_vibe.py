@@ -341,7 +341,6 @@ def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
         "detectors/lk_vibe/tracks/outliers": "points2d",
         "detectors/lk_vibe/prev_compensated": "image",
         "detectors/lk_vibe/depth_moved_in": "mask",
-        "detectors/lk_vibe/depth_grown": "mask",
         "detectors/lk_vibe/final": "mask",
         "detectors/lk_vibe/inlier_ratio": "scalar",
         "detectors/lk_vibe/median_flow_px": "scalar",

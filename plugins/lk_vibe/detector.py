@@ -457,8 +457,6 @@ class LKViBeDetector:
             log_.mask(f"{base}/updating", res.updating, label="not updated", color=(255, 200, 40))
         if last.get("depth_new") is not None:
             log_.mask(f"{base}/depth_moved_in", last["depth_new"], label="moved in", color=(255, 120, 40))
-        if last.get("grown") is not None:
-            log_.mask(f"{base}/depth_grown", last["grown"], label="grown", color=(200, 80, 255))
         if last.get("final") is not None:
             log_.mask(f"{base}/final", last["final"])
 
