@@ -63,6 +63,12 @@ max_source_points     7-Scenes ATE / ms  synthetic loop ATE / ms
 1000                  1.05 cm / 17.9     1.56 cm / 25.3
 ====================  =================  =====================
 
+On an idle machine the loop at 640x480 takes 55 ms per frame with every point and
+19 ms with 1,500 (``python benchmarks/bench_backends.py --scenes loop --loop-size
+640x480 --backends kiss_icp``). On the default synthetic sequence (60 frames,
+``semslam compare synthetic --detectors oracle --odometry kiss_icp --frames 60``) the cap
+costs accuracy: ATE 2.4 cm with every point, 3.2 cm with 1,500.
+
 The pixel stride is given for a 640 px wide image and scales with the width: at
 320x240 a stride of 4 left ~4,800 points and KISS-ICP lost track on the synthetic
 loop (ATE 14.8 cm); with the scaled stride (2) it keeps 1.8 cm.
