@@ -220,10 +220,13 @@ class Pipeline:
         t_loop = time.perf_counter()
         done = 0
         frames_log = open(out / "per_frame.jsonl", "a" if resume else "w")
+        stop = _DeferredInterrupt()
         try:
+            stop.install()
             hook.semslam_run_start(run=run)
             warm = start - 1 if resume and start > 0 else None
             for i, frame, read_ms in self._frames(warm if warm is not None else start, n):
+                stop.check()
                 if isinstance(frame, FrameError):
                     if cfg.source_options.on_bad_frame == "error":
                         raise frame
@@ -252,6 +255,7 @@ class Pipeline:
                 done += 1
                 if progress:
                     progress(i + 1, n)
+                stop.check()
         except KeyboardInterrupt as e:
             run.interrupted = True
             error = e
@@ -259,6 +263,7 @@ class Pipeline:
         except BaseException as e:  # noqa: BLE001 - results are written before re-raising
             error = e
         finally:
+            stop.uninstall()
             frames_log.close()
         wall = time.perf_counter() - t_loop
         _drop_unfinished_frame(run)
@@ -378,6 +383,42 @@ class Pipeline:
         atomic_write_json(out / "metrics.json", metrics)
         files.append(out / "metrics.json")
         return RunSummary(out, metrics, files, run.interrupted, error)
+
+
+class _DeferredInterrupt:
+    """Ctrl-C during a run stops it between frames, not inside a stage: a first SIGINT is
+    noted and raised as KeyboardInterrupt once the current frame is done (a stage cut
+    inside a native library or while holding a lock could leave the recording or the
+    results unwritable); a second one raises at once. Only in the main thread (signal
+    handlers cannot be set elsewhere); other threads keep Python's default behaviour."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._previous = None
+
+    def install(self) -> None:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def uninstall(self) -> None:
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        self.count += 1
+        if self.count > 1:
+            raise KeyboardInterrupt
+        log.warning("interrupt: stopping after the current frame (Ctrl-C again to stop at once)")
+
+    def check(self) -> None:
+        if self.count:
+            raise KeyboardInterrupt
 
 
 def _drop_unfinished_frame(run: RunContext) -> None:
