@@ -20,7 +20,7 @@ from semslam_plugins.yolact.weights import WeightsError, infer_arch, load_weight
 SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_small_synth.pt"
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
 SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.77 on these frames (random weights: 0)
-SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.57
+SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.54
 SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.83
 
 
