@@ -149,7 +149,7 @@ class LKViBeDetector:
         # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
         new = confirmed = None
-        past = self._past(cfg.veto_gap)
+        past = self._history[0] if self._history else None  # veto_gap frames back, or the oldest kept so far
         if past is not None and dproc is not None and past[1] is not None:
             new, confirmed = self._depth_change(dproc, past[1], K, past[2])
         growing = cfg.depth_grow and new is not None
@@ -240,13 +240,6 @@ class LKViBeDetector:
         self._remember(img, grey, depth, dproc)
         self.frames += 1
         return out
-
-    def _past(self, gap: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray] | None:
-        """(image, depth, past -> current camera) of the frame ``gap`` back, or of the oldest
-        one kept while fewer have been seen; None without history."""
-        if not self._history:
-            return None
-        return self._history[max(0, len(self._history) - gap)]
 
     def _chain_history(self, rigid: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Keep the last ``veto_gap`` frames with their camera motion to the current frame."""

@@ -9,8 +9,8 @@ as several full passes over the image or the sample stack.
 * :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its two depth
   tests (the point moved in; the past frame confirms a static surface or did not see it).
 
-All loops are single-threaded and release the GIL (``nogil``), so another thread of the run
-(odometry, mapping) can work meanwhile. Compiled code is cached next to this file.
+All loops are single-threaded and release the GIL (``nogil``), so the run's frame reader
+thread can decode meanwhile. Compiled code is cached next to this file.
 """
 
 from __future__ import annotations

@@ -207,10 +207,17 @@ class ViBe:
     # -- per frame --------------------------------------------------------------------------
 
     def _classify(self, img: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
-        """Foreground: fewer than ``#min`` samples within the pixel's threshold (False outside ``valid``)."""
+        """Foreground: fewer than ``#min`` samples within the pixel's threshold, or failing
+        the colour-distortion test where one applies (False outside ``valid``)."""
         out = np.empty(self.shape, bool)
-        kernels.classify(self.samples, img, self.threshold, self.cfg.min_matches, _NO_MASK if valid is None else valid, _NO_UNIT, _NO_MASK, 0.0, out)
+        unit, homogeneous, limit2 = self._distortion_test()
+        kernels.classify(self.samples, img, self.threshold, self.cfg.min_matches, _NO_MASK if valid is None else valid, unit, homogeneous, limit2, out)
         return out
+
+    def _distortion_test(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(mean-colour direction, where it applies, squared limit) of a colour-distortion
+        test on background verdicts; plain ViBe has none."""
+        return _NO_UNIT, _NO_MASK, 0.0
 
     def apply(self, image: np.ndarray, valid: np.ndarray | None = None) -> ViBeResult:
         """Segment one frame and update the model.
@@ -422,20 +429,15 @@ class ViBePlus(ViBe):
 
     # -- per frame --------------------------------------------------------------------------
 
-    def _classify(self, img: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
-        """ViBe's verdict, and where the samples are homogeneous (spread at most radius_min)
-        also the colour-distortion test (Kim et al.'s codebook measure): a background pixel
-        whose colour x lies farther than ``color_distortion_max`` from the line through the
-        origin and the model's mean colour (a chroma change that brightness alone does not
-        explain) is foreground. Elsewhere the mean of the samples is not a colour."""
+    def _distortion_test(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Colour-distortion test (Kim et al.'s codebook measure) where the samples are
+        homogeneous (spread at most radius_min): a background pixel whose colour x lies
+        farther than ``color_distortion_max`` from the line through the origin and the
+        model's mean colour (a chroma change that brightness alone does not explain) is
+        foreground. Elsewhere the mean of the samples is not a colour."""
         if not (self.cfg.color_distortion and self.channels == 3):
-            return super()._classify(img, valid)
-        out = np.empty(self.shape, bool)
-        kernels.classify(
-            self.samples, img, self.threshold, self.cfg.min_matches, _NO_MASK if valid is None else valid,
-            self.model_unit, self.homogeneous, float(self.cfg.color_distortion_max) ** 2, out,
-        )
-        return out
+            return super()._distortion_test()
+        return self.model_unit, self.homogeneous, float(self.cfg.color_distortion_max) ** 2
 
     def _masks(self, img: np.ndarray, fg: np.ndarray, valid: np.ndarray | None) -> ViBeResult:
         cfg = self.cfg
