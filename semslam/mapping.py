@@ -8,11 +8,14 @@ small histogram of semantic class votes.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from semslam.classes import CLASSES
 
 _OFF = 1 << 20  # voxel index offset: +-1M voxels per axis
 _N_CLASSES = max(c.id for c in CLASSES) + 1
+_EMPTY = -1  # a free hash-table slot (voxel keys are non-negative)
+_GOLDEN = 0x9E3779B97F4A7C15 - (1 << 64)  # 2^64 / golden ratio, as a signed 64-bit integer
 
 
 def voxel_keys(pts: np.ndarray, voxel: float) -> np.ndarray:
@@ -20,85 +23,131 @@ def voxel_keys(pts: np.ndarray, voxel: float) -> np.ndarray:
     return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
+@njit(cache=True, nogil=True)
+def _slot(key: int, shift: int, mask: int) -> int:
+    return ((key * _GOLDEN) >> shift) & mask  # Fibonacci hashing: the product's top bits (it wraps in int64)
+
+
+@njit(cache=True, nogil=True)
+def _rehash(old_keys, old_rows, keys, rows):
+    mask = len(keys) - 1
+    shift = 64 - int(np.log2(len(keys)))
+    for j in range(len(old_keys)):
+        k = old_keys[j]
+        if k == _EMPTY:
+            continue
+        h = _slot(k, shift, mask)
+        while keys[h] != _EMPTY:
+            h = (h + 1) & mask
+        keys[h] = k
+        rows[h] = old_rows[j]
+
+
+@njit(cache=True, nogil=True)
+def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
+    """Accumulate each point into its voxel's row (a new row for a new voxel); returns the
+    new number of rows. The caller guarantees room for every point to be new."""
+    mask = len(keys) - 1
+    shift = 64 - int(np.log2(len(keys)))
+    has_cids = len(cids) > 0
+    last_key, last_row = _EMPTY, 0
+    for i in range(len(pts)):
+        ix = np.int64(np.floor(pts[i, 0] / voxel)) + _OFF
+        iy = np.int64(np.floor(pts[i, 1] / voxel)) + _OFF
+        iz = np.int64(np.floor(pts[i, 2] / voxel)) + _OFF
+        key = (ix << 42) | (iy << 21) | iz
+        if key == last_key:  # neighbouring pixels often share a voxel
+            r = last_row
+        else:
+            h = _slot(key, shift, mask)
+            while True:
+                k = keys[h]
+                if k == key:
+                    r = rows[h]
+                    break
+                if k == _EMPTY:
+                    keys[h] = key
+                    rows[h] = n
+                    r = n
+                    n += 1
+                    break
+                h = (h + 1) & mask
+            last_key, last_row = key, r
+        for c in range(3):
+            acc[r, c] += pts[i, c]
+            acc[r, 3 + c] += cols[i, c]
+        acc[r, 6] += 1.0
+        if has_cids:
+            v = votes[r, cids[i]]
+            if v < 65535:
+                votes[r, cids[i]] = v + 1
+    return n
+
+
 class VoxelMap:
     """Voxel-hashed accumulator. Per-voxel data lives in append-only buffers (amortised
-    doubling); a sorted key index maps voxel keys to buffer rows."""
+    doubling); an open-addressing hash table (linear probing, compiled) maps voxel keys
+    to buffer rows, so integrating a frame is one pass over its points."""
 
     def __init__(self, voxel_size: float = 0.02, n_classes: int = _N_CLASSES) -> None:
         self.voxel = float(voxel_size)
         self.n_classes = n_classes
         self._n = 0
-        self._skeys = np.zeros(0, np.int64)  # sorted voxel keys
-        self._srow = np.zeros(0, np.int64)  # buffer row of each sorted key
+        self._tkeys = np.full(2048, _EMPTY, np.int64)  # hash table: voxel key per slot
+        self._trows = np.zeros(2048, np.int64)  # buffer row per slot
         self._alloc(1024)
 
     def _alloc(self, cap: int) -> None:
         n = self._n
-        old = getattr(self, "_xyz", None)
-        xyz, rgb = np.zeros((cap, 3)), np.zeros((cap, 3))
-        count, votes = np.zeros(cap, np.int32), np.zeros((cap, self.n_classes), np.uint16)
-        if old is not None:
-            xyz[:n], rgb[:n], count[:n], votes[:n] = self._xyz[:n], self._rgb[:n], self._count[:n], self._votes[:n]
-        self._xyz, self._rgb, self._count, self._votes = xyz, rgb, count, votes
+        acc, votes = np.zeros((cap, 7)), np.zeros((cap, self.n_classes), np.uint16)
+        if hasattr(self, "_acc"):
+            acc[:n], votes[:n] = self._acc[:n], self._votes[:n]
+        self._acc, self._votes = acc, votes  # acc row: summed x, y, z, r, g, b and the count (one cache line)
+
+    def _reserve(self, extra: int) -> None:
+        """Room for ``extra`` more voxels: buffers and a hash table at most half full."""
+        need = self._n + extra
+        if need > len(self._acc):
+            self._alloc(max(2 * len(self._acc), need))
+        if 2 * need > len(self._tkeys):
+            size = len(self._tkeys)
+            while size < 2 * need:
+                size *= 2
+            tkeys, trows = np.full(size, _EMPTY, np.int64), np.zeros(size, np.int64)
+            _rehash(self._tkeys, self._trows, tkeys, trows)
+            self._tkeys, self._trows = tkeys, trows
 
     def __len__(self) -> int:
         return self._n
 
     @property
     def count(self) -> np.ndarray:
-        return self._count[: self._n]
+        return self._acc[: self._n, 6].astype(np.int64)
 
     def integrate(self, pts: np.ndarray, colors: np.ndarray | None = None, class_ids: np.ndarray | None = None) -> None:
         """Add world points (N, 3) with colours (N, 3 uint8) and class ids (N,)."""
         if len(pts) == 0:
             return
-        keys = voxel_keys(pts, self.voxel)
-        uniq, inv = np.unique(keys, return_inverse=True)
-        m = len(uniq)
-        cnt = np.bincount(inv, minlength=m).astype(np.int32)
-        xyz = np.stack([np.bincount(inv, pts[:, k], m) for k in range(3)], 1)
-        cols = colors if colors is not None else np.full((len(pts), 3), 128, np.uint8)
-        rgb = np.stack([np.bincount(inv, cols[:, k].astype(np.float64), m) for k in range(3)], 1)
-        if class_ids is not None:
-            cid = np.clip(class_ids.astype(np.int64), 0, self.n_classes - 1)
-            votes = np.bincount(inv * self.n_classes + cid, minlength=m * self.n_classes).reshape(m, self.n_classes)
-        else:
-            votes = None
-        pos = np.searchsorted(self._skeys, uniq)
-        exists = np.zeros(m, bool)
-        inside = pos < len(self._skeys)
-        exists[inside] = self._skeys[pos[inside]] == uniq[inside]
-        rows = np.empty(m, np.int64)
-        rows[exists] = self._srow[pos[exists]]
-        new = ~exists
-        k = int(new.sum())
-        if k:
-            if self._n + k > len(self._count):
-                self._alloc(max(2 * len(self._count), self._n + k))
-            rows[new] = np.arange(self._n, self._n + k)
-            self._n += k
-            self._skeys = np.insert(self._skeys, pos[new], uniq[new])
-            self._srow = np.insert(self._srow, pos[new], rows[new])
-        self._xyz[rows] += xyz
-        self._rgb[rows] += rgb
-        self._count[rows] += cnt
-        if votes is not None:
-            # only the (voxel, class) cells that got votes (mostly one per voxel), saturating at 65535
-            nz = np.flatnonzero(votes)
-            cell = rows[nz // self.n_classes] * self.n_classes + nz % self.n_classes
-            flat = self._votes.reshape(-1)
-            flat[cell] = np.minimum(flat[cell].astype(np.int64) + votes.ravel()[nz], 65535).astype(np.uint16)
+        pts = np.ascontiguousarray(pts, np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {pts.shape}")
+        cols = np.ascontiguousarray(colors, np.uint8) if colors is not None else np.full((len(pts), 3), 128, np.uint8)
+        cid = np.ascontiguousarray(np.clip(class_ids, 0, self.n_classes - 1), np.int64) if class_ids is not None else np.zeros(0, np.int64)
+        if len(cols) != len(pts) or (class_ids is not None and len(cid) != len(pts)):
+            raise ValueError(f"{len(pts)} points, {len(cols)} colours and {len(cid) if class_ids is not None else len(pts)} class ids")
+        self._reserve(len(pts))
+        self._n = _integrate(pts, self.voxel, cols, cid, self._tkeys, self._trows, self._n, self._acc, self._votes)
 
     def _sel(self, min_count: int) -> np.ndarray:
         return self.count >= min_count
 
     def points(self, min_count: int = 1) -> np.ndarray:
-        s = self._sel(min_count)
-        return self._xyz[: self._n][s] / self.count[s, None]
+        a = self._acc[: self._n][self._sel(min_count)]
+        return a[:, :3] / a[:, 6:7]
 
     def colors(self, min_count: int = 1) -> np.ndarray:
-        s = self._sel(min_count)
-        return np.clip(self._rgb[: self._n][s] / self.count[s, None], 0, 255).astype(np.uint8)
+        a = self._acc[: self._n][self._sel(min_count)]
+        return np.clip(a[:, 3:6] / a[:, 6:7], 0, 255).astype(np.uint8)
 
     def class_ids(self, min_count: int = 1) -> np.ndarray:
         """Majority class per voxel; 0 (void) where no vote was cast."""
@@ -108,7 +157,7 @@ class VoxelMap:
         return ids
 
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self._skeys, self._srow, self._xyz, self._rgb, self._count, self._votes))
+        return sum(a.nbytes for a in (self._tkeys, self._trows, self._acc, self._votes))
 
 
 def write_ply(path, points: np.ndarray, colors: np.ndarray, class_ids: np.ndarray | None = None) -> None:

@@ -87,3 +87,38 @@ def test_memory_follows_the_map_not_the_frame_count(tmp_path: Path):
     growth = float(np.median([rss[k] for k in late]) - np.median([rss[k] for k in early]))
     assert growth - map_growth < BOUND_MB, f"RSS grew {growth:.1f} MB over the second half (map {map_growth:.1f} MB): {rss}"
     assert (tmp_path / "run" / "recording.rrd").stat().st_size > 0
+
+
+def test_voxel_map_matches_its_numpy_definition():
+    """The hashed voxel map (through several table growths) holds, per voxel of the points
+    given so far, their count, mean position, mean colour and majority class."""
+    from semslam.mapping import VoxelMap, voxel_keys
+
+    rng = np.random.default_rng(3)
+    vm = VoxelMap(0.05)
+    chunks = []
+    for f in range(6):  # overlapping clouds: most voxels are hit again, some are new
+        n = int(rng.integers(3000, 20000))
+        p = rng.normal(size=(n, 3)) * (0.5 + f * 0.3) + f * 0.1
+        c = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+        ids = np.where(p[:, 0] > 0, 7, 2) + (rng.random(n) < 0.1)
+        vm.integrate(p, c, ids)
+        chunks.append((p, c, ids))
+    vm.integrate(np.zeros((0, 3)))
+    P, C, I = (np.concatenate(x) for x in zip(*chunks))
+    keys, inv = np.unique(voxel_keys(P, 0.05), return_inverse=True)
+    cnt = np.bincount(inv)
+    assert len(vm) == len(keys) and vm.count.sum() == len(P)
+    order = np.argsort(voxel_keys(vm.points(), 0.05))
+    assert np.array_equal(np.sort(voxel_keys(vm.points(), 0.05)), keys)
+    np.testing.assert_array_equal(vm.count[order], cnt)
+    mean = np.stack([np.bincount(inv, P[:, k]) for k in range(3)], 1) / cnt[:, None]
+    np.testing.assert_allclose(vm.points()[order], mean, atol=1e-9)
+    col = np.stack([np.bincount(inv, C[:, k].astype(float)) for k in range(3)], 1) / cnt[:, None]
+    assert np.abs(vm.colors()[order].astype(float) - np.clip(col, 0, 255)).max() <= 1.0
+    votes = np.zeros((len(keys), vm.n_classes), int)
+    np.add.at(votes, (inv, I), 1)
+    ids = vm.class_ids()[order]
+    assert np.all(votes[np.arange(len(keys)), ids] == votes.max(axis=1))  # a majority class (ties: any of them)
+    keep = vm.count >= 3
+    assert len(vm.points(3)) == keep.sum()
