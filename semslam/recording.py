@@ -161,6 +161,11 @@ def _batcher_config() -> rr.ChunkBatcherConfig:
     return rr.ChunkBatcherConfig(flush_tick=tick, flush_num_bytes=size)
 
 
+#: per-frame scalars (metrics, timings) are sent in column batches of this many frames; an
+#: interrupted run sends what it holds when it writes its outputs
+SCALAR_FLUSH_FRAMES = 10
+
+
 def _jpeg(img: np.ndarray, quality: int) -> bytes:
     if img.ndim == 3 and img.shape[2] == 3:
         bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)  # a contiguous copy: encodes twice as fast as a reversed view
@@ -186,6 +191,8 @@ class Recorder:
         self._gt: list[np.ndarray] = []
         self.application_id = application_id
         self.cfg = None
+        self._scalars: dict[str, tuple[list[int], list[float], list[float]]] = {}  # path -> frames, stamps, values not sent yet
+        self._frames_since_flush = 0
 
     def _p(self, path: str) -> str:
         return f"{self.prefix}/{path}" if self.prefix else path
@@ -240,9 +247,13 @@ class Recorder:
         if f.index % cfg.map_every == 0:
             self._log_trajectories()
         for k, v in result.metrics.items():
-            rec.log(self._p(f"metrics/{k}"), rr.Scalars(float(v)))
+            if not k.startswith("mask_px_"):  # pixel counts for pooled scores: per_frame.jsonl has them, a plot would not help
+                self._scalar(f"metrics/{k}", f.index, f.timestamp, v)
         for k, v in result.timings_ms.items():
-            rec.log(self._p(f"timings/{k}_ms"), rr.Scalars(float(v)))
+            self._scalar(f"timings/{k}_ms", f.index, f.timestamp, v)
+        self._frames_since_flush += 1
+        if self._frames_since_flush >= SCALAR_FLUSH_FRAMES:
+            self._flush_scalars()
         self.log_items(ctx.log)
 
     @hookimpl(trylast=True)
@@ -251,6 +262,7 @@ class Recorder:
             return []
         if run.trajectory:
             self._est = [p.pose[:3, 3] for p in run.trajectory]
+        self._flush_scalars()
         self._log_trajectories()
         self.log_items(run.static_log)
         if self._own_stream:
@@ -260,6 +272,25 @@ class Recorder:
         return []
 
     # -- helpers ------------------------------------------------------------------------------
+
+    def _scalar(self, path: str, frame: int, stamp: float, value: float) -> None:
+        col = self._scalars.setdefault(path, ([], [], []))
+        col[0].append(frame)
+        col[1].append(float(stamp))
+        col[2].append(float(value))
+
+    def _flush_scalars(self) -> None:
+        """Send the buffered per-frame scalars, one column batch per entity (far cheaper than a
+        ``log`` call per value and frame)."""
+        for path, (frames, stamps, values) in self._scalars.items():
+            if frames:
+                self.rec.send_columns(
+                    self._p(path),
+                    indexes=[rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time", duration=stamps)],
+                    columns=rr.Scalars.columns(scalars=values),
+                )
+        self._scalars = {}
+        self._frames_since_flush = 0
 
     def _log_trajectories(self) -> None:
         if len(self._est) >= 2:
