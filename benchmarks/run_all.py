@@ -24,6 +24,10 @@ Columns:
   own included; imports, start-up and writing the outputs left out).
 * ``fps``: frames / wall second of the run loop; ``fps(cpu)``: frames per CPU second, what one
   core would give with the machine to itself (a lower bound on what two cores give).
+* Every per-frame figure leaves out the first ``--warmup`` frames (default 5): loading the
+  compiled kernels, ViBe's and KISS-ICP's first frames and the recorder's first messages are a
+  one-off cost, shown as ``warm-up s`` (the wall time from the loop's start to the end of the
+  last warm-up frame).
 * ``rss``: the child's peak resident set size. ``rrd/frame``: ``recording.rrd`` bytes per frame.
 * ``rec overhead``: extra CPU (and wall) of a configuration with recording over the same one without.
 
@@ -78,11 +82,14 @@ class StageCPU:
 
     name = "bench_stage_cpu"
 
-    def __init__(self) -> None:
+    def __init__(self, warmup: int = 0) -> None:
         self.cpu: dict[str, float] = {}
+        self.warmup = warmup  # frames left out of the per-frame figures
+        self.frames_seen = 0
         self.reader_clock: int | None = None
         self._reader_last = 0.0
         self.map_points = 0.0
+        self.warm_at: tuple[float, float, float] | None = None  # (wall, process CPU, reader CPU) when the warm-up ended
 
     def _reader(self) -> float:
         if self.reader_clock is not None:
@@ -98,11 +105,17 @@ class StageCPU:
     def _timed(self, stage: str):
         t = self._now()
         result = yield
-        self.cpu[stage] = self.cpu.get(stage, 0.0) + self._now() - t
+        if self.frames_seen >= self.warmup:
+            self.cpu[stage] = self.cpu.get(stage, 0.0) + self._now() - t
         return result
 
+    def frame_finished(self) -> None:
+        self.frames_seen += 1
+        if self.frames_seen == self.warmup:
+            self.warm_at = (time.perf_counter(), time.process_time(), self._reader())
 
-def _make_stage_cpu():
+
+def _make_stage_cpu(warmup: int = 0):
     from semslam import hookimpl
 
     class _Impl(StageCPU):
@@ -129,17 +142,22 @@ def _make_stage_cpu():
         @hookimpl(wrapper=True)
         def semslam_frame_done(self, result, ctx):
             self.map_points = result.metrics.get("map_points", self.map_points)
-            return (yield from self._timed("observers"))
+            try:
+                return (yield from self._timed("observers"))
+            finally:
+                self.frame_finished()
 
         @hookimpl
         def semslam_run_start(self, run):
-            self.loop_start = time.process_time()
+            self.loop_start = (time.perf_counter(), time.process_time())
+            if self.warmup == 0:
+                self.warm_at = (*self.loop_start, 0.0)
 
         @hookimpl(tryfirst=True)
         def semslam_run_end(self, run):
-            self.loop_cpu = time.process_time() - self.loop_start
+            self.loop_end = (time.perf_counter(), time.process_time(), self._reader())
 
-    return _Impl()
+    return _Impl(warmup)
 
 
 class TimedSource:
@@ -148,7 +166,8 @@ class TimedSource:
     def __init__(self, src, stage_cpu: StageCPU) -> None:
         self.src, self.stage_cpu = src, stage_cpu
         self.intrinsics, self.description = src.intrinsics, src.description
-        self.read_cpu = 0.0
+        self.read_cpu = 0.0  # over the frames after the warm-up
+        self.reads = 0
 
     def __len__(self) -> int:
         return len(self.src)
@@ -162,7 +181,9 @@ class TimedSource:
         try:
             return self.src.frame(i)
         finally:
-            self.read_cpu += time.thread_time() - t
+            if i >= self.stage_cpu.warmup:
+                self.read_cpu += time.thread_time() - t
+                self.reads += 1
 
 
 class LoopSource:
@@ -230,7 +251,7 @@ def child(spec: dict) -> dict:
         recording={"enabled": rec},
         source_options={"frames": spec["frames"]} if not spec.get("loop") else {},
     )
-    stage_cpu = _make_stage_cpu()
+    stage_cpu = _make_stage_cpu(spec.get("warmup", 0))
     if spec.get("loop"):
         src = LoopSource(Path(spec["source"]), spec["frames"], spec.get("scale", 0.5))
     else:
@@ -244,22 +265,32 @@ def child(spec: dict) -> dict:
 
     rss0 = _rss_peak_mb()
     summary = runner.run(cfg, progress=progress, observers=[stage_cpu], source=source)
-    cpu = stage_cpu.loop_cpu  # the run loop only: imports and start-up are left out
     m = summary.metrics
     done = max(int(m["frames"]), 1)
+    warmup = stage_cpu.warmup if stage_cpu.warm_at is not None and done > stage_cpu.warmup else 0
+    if warmup == 0:  # too short a run to leave anything out
+        stage_cpu.warm_at = (*stage_cpu.loop_start, 0.0)
+    timed = done - warmup
+    (w0, c0, _), (w1, c1, _) = stage_cpu.warm_at, stage_cpu.loop_end
     rrd = summary.out_dir / "recording.rrd"
-    wall_ms = dict(m["stage_ms_per_frame"])
-    cpu_ms = {k: v / done * 1e3 for k, v in stage_cpu.cpu.items()}
-    cpu_ms["read"] = source.read_cpu / done * 1e3
+    wall_ms: dict[str, float] = {}
+    for line in (summary.out_dir / "per_frame.jsonl").read_text().splitlines()[warmup:]:
+        for k, v in json.loads(line)["timings_ms"].items():
+            wall_ms[k] = wall_ms.get(k, 0.0) + v / timed
+    cpu_ms = {k: v / timed * 1e3 for k, v in stage_cpu.cpu.items()}
+    cpu_ms["read"] = source.read_cpu / max(source.reads, 1) * 1e3
     wall_ms["logging"], cpu_ms["logging"] = wall_ms.pop("observers", 0.0), cpu_ms.pop("observers", 0.0)
     return {
         "config": spec["config"],
         "data": spec["data"],
         "frames": done,
+        "warmup_frames": warmup,
+        "warmup_s": w0 - stage_cpu.loop_start[0],
         "size": f"{src.intrinsics.width}x{src.intrinsics.height}",
-        "fps": m["fps"],
-        "wall_s": m["wall_s"],
-        "cpu_ms_per_frame": cpu / done * 1e3,
+        "fps": timed / (w1 - w0) if w1 > w0 else m["fps"],
+        "fps_with_warmup": m["fps"],
+        "wall_s": w1 - w0,
+        "cpu_ms_per_frame": (c1 - c0) / timed * 1e3,
         "stage_wall_ms": wall_ms,
         "stage_cpu_ms": cpu_ms,
         "rss_peak_mb": _rss_peak_mb(),
@@ -307,15 +338,19 @@ def _f(v, fmt="{:.1f}") -> str:
 
 
 def table(rows: list[dict]) -> str:
-    head = ["data", "configuration", "frames", *(f"{s} wall/cpu" for s in STAGES), "cpu/frame", "fps", "fps(cpu)", "rss MB", "rrd KB/frame"]
+    head = ["data", "configuration", "frames", *(f"{s} wall/cpu" for s in STAGES), "cpu/frame", "fps", "fps(cpu)", "warm-up s", "rss MB", "rrd KB/frame"]
     lines = []
     for r in rows:
         st = [f"{r['stage_wall_ms'].get(s, 0):.1f}/{r['stage_cpu_ms'].get(s, 0):.1f}" for s in STAGES]
         rrd = r["rrd_bytes_per_frame"]
         lines.append(
-            [r["data"], r["config"], str(r["frames"]), *st, f"{r['cpu_ms_per_frame']:.1f}", f"{r['fps']:.1f}", f"{1e3 / r['cpu_ms_per_frame']:.1f}", f"{r['rss_peak_mb']:.0f}", _f(rrd / 1024 if rrd else None)]
+            [r["data"], r["config"], str(r["frames"]), *st, f"{r['cpu_ms_per_frame']:.1f}", f"{r['fps']:.1f}", f"{1e3 / r['cpu_ms_per_frame']:.1f}", f"{r.get('warmup_s', 0):.2f}", f"{r['rss_peak_mb']:.0f}", _f(rrd / 1024 if rrd else None)]
         )
     return markdown_table(lines, head)
+
+
+def _timed(r: dict) -> int:
+    return r["frames"] - r.get("warmup_frames", 0)
 
 
 def overheads(rows: list[dict]) -> list[str]:
@@ -325,7 +360,7 @@ def overheads(rows: list[dict]) -> list[str]:
         if name.endswith("+rec") and (data, name[: -len("+rec")]) in by:
             b = by[(data, name[: -len("+rec")])]
             cpu = r["cpu_ms_per_frame"] / b["cpu_ms_per_frame"] - 1
-            wall = (r["wall_s"] / r["frames"]) / (b["wall_s"] / b["frames"]) - 1
+            wall = (r["wall_s"] / _timed(r)) / (b["wall_s"] / _timed(b)) - 1
             out.append(f"recording overhead, {name} on {data}: {100 * cpu:+.1f} % CPU, {100 * wall:+.1f} % wall (vs {b['config']})")
     return out
 
@@ -340,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-dir", type=Path, default=None, help="keep the exported synthetic frames here (default: a temporary folder)")
     ap.add_argument("--no-7scenes", action="store_true", help="skip the shared 7-Scenes excerpt even when present")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--warmup", type=int, default=5, help="first frames of each run left out of the per-frame figures (their wall time is the warm-up column)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -361,7 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for data, folder in datasets.items():
         for name in configs:
-            spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "out": str(root / f"{data}-{name}")}
+            spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}")}
             r = run_child(spec)
             rows.append(r)
             print(f"  {data:10s} {name:30s} {r['fps']:5.1f} fps, {r['cpu_ms_per_frame']:6.1f} CPU ms/frame", flush=True)
