@@ -69,6 +69,27 @@ On an idle machine the loop at 640x480 takes 55 ms per frame with every point an
 ``semslam compare synthetic --detectors oracle --odometry kiss_icp --frames 60``) the cap
 costs accuracy: ATE 2.4 cm with every point, 3.2 cm with 1,500.
 
+ICP's convergence criterion sets how many of the 20 iterations a frame takes. KISS-ICP's
+1e-4 spends them on updates far below the depth noise; 5e-4 (the default) takes about a
+third less CPU for the same accuracy within the noise of the sequences (backend CPU ms per
+frame with ``max_source_points`` 1,500; 7-Scenes 100 frames, detector ``none``; the close
+composite is 7-Scenes with 6 people walking 0.6-1.2 m ahead, ``semslam synth DIR --background
+../shared/data/7scenes_000-099 --people 6 --mover-distance 0.6,1.2 --seed 1 --frames 100``;
+the synthetic loop has 90 frames, ``oracle``; the default synthetic sequence is the benchmark
+suite's 60 frames):
+
+===========================  =================  =================  =================
+ATE (cm)                     1e-4               5e-4 (default)     1e-3
+===========================  =================  =================  =================
+7-Scenes                     1.00 (27 ms CPU)   1.03 (18 ms)       1.04 (13 ms)
+close composite, lk_vibe     1.57               1.54               1.61
+close composite, oracle      1.24               1.31               1.38
+synthetic loop 320x240       1.78 (39 ms)       1.69 (26 ms)       1.98 (18 ms)
+synthetic loop 640x480       1.37 (40 ms)       1.46 (24 ms)       2.02 (18 ms)
+default synthetic, oracle    5.64               4.38               -
+default synthetic, lk_vibe   5.69               5.42               -
+===========================  =================  =================  =================
+
 The pixel stride is given for a 640 px wide image and scales with the width: at
 320x240 a stride of 4 left ~4,800 points and KISS-ICP lost track on the synthetic
 loop (ATE 14.8 cm); with the scaled stride (2) it keeps 1.8 cm.
@@ -99,7 +120,7 @@ class KissICPOptions(ComponentOptions):
     min_motion_th: float = Field(0.005, ge=0)  # metres; frames moving less do not update the adaptive threshold
     fixed_threshold: float | None = Field(None, gt=0)  # metres; set to switch the adaptive threshold off
     max_iterations: int = Field(20, ge=1)  # ICP iterations per frame
-    convergence: float = Field(1e-4, gt=0)  # ICP stops when the update is below this
+    convergence: float = Field(5e-4, gt=0)  # ICP stops when the update is below this (kiss-icp's own default: 1e-4)
     threads: int = Field(0, ge=0)  # registration threads (0: all cores)
     min_points: int = Field(300, ge=3)  # fewer static points: coast on the constant-velocity model (tracking failure)
     max_step_m: float = Field(0.25, gt=0)  # a frame-to-frame jump larger than this counts as a failure and is rejected
