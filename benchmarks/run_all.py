@@ -375,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-dir", type=Path, default=None, help="keep the exported synthetic frames here (default: a temporary folder)")
     ap.add_argument("--no-7scenes", action="store_true", help="skip the shared 7-Scenes excerpt even when present")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration; the table shows the median run by CPU per frame (run-to-run spread is several %%)")
     ap.add_argument("--warmup", type=int, default=5, help="first frames of each run left out of the per-frame figures (their wall time is the warm-up column)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -398,9 +399,12 @@ def main(argv: list[str] | None = None) -> int:
     for data, folder in datasets.items():
         for name in configs:
             spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}")}
-            r = run_child(spec)
+            runs = sorted((run_child(spec) for _ in range(max(1, a.repeat))), key=lambda r: r["cpu_ms_per_frame"])
+            r = runs[len(runs) // 2]  # the median run by CPU per frame
+            r["repeats"] = [round(x["cpu_ms_per_frame"], 1) for x in runs]
             rows.append(r)
-            print(f"  {data:10s} {name:30s} {r['fps']:5.1f} fps, {r['cpu_ms_per_frame']:6.1f} CPU ms/frame", flush=True)
+            spread = f" (runs: {', '.join(map(str, r['repeats']))})" if len(runs) > 1 else ""
+            print(f"  {data:10s} {name:30s} {r['fps']:5.1f} fps, {r['cpu_ms_per_frame']:6.1f} CPU ms/frame{spread}", flush=True)
     print()
     print(table(rows))
     print()
