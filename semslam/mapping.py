@@ -16,6 +16,7 @@ _OFF = 1 << 20  # voxel index offset: +-1M voxels per axis
 _N_CLASSES = max(c.id for c in CLASSES) + 1
 _EMPTY = -1  # a free hash-table slot (voxel keys are non-negative)
 _GOLDEN = 0x9E3779B97F4A7C15 - (1 << 64)  # 2^64 / golden ratio, as a signed 64-bit integer
+_MAX_LOAD = 0.7  # hash-table fill at most (linear probing stays short below it)
 
 
 def voxel_keys(pts: np.ndarray, voxel: float) -> np.ndarray:
@@ -105,13 +106,13 @@ class VoxelMap:
         self._acc, self._votes = acc, votes  # acc row: summed x, y, z, r, g, b and the count (one cache line)
 
     def _reserve(self, extra: int) -> None:
-        """Room for ``extra`` more voxels: buffers and a hash table at most half full."""
+        """Room for ``extra`` more voxels: buffers, and a hash table at most 70 % full."""
         need = self._n + extra
         if need > len(self._acc):
             self._alloc(max(2 * len(self._acc), need))
-        if 2 * need > len(self._tkeys):
+        if need > _MAX_LOAD * len(self._tkeys):
             size = len(self._tkeys)
-            while size < 2 * need:
+            while need > _MAX_LOAD * size:
                 size *= 2
             tkeys, trows = np.full(size, _EMPTY, np.int64), np.zeros(size, np.int64)
             _rehash(self._tkeys, self._trows, tkeys, trows)
