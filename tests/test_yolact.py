@@ -389,11 +389,23 @@ def test_detector_plugin_contract(unseen_frames, shipped_detector):
     assert kinds["boxes2d"].data["labels"][0].split()[0] in det.class_names
     dm = det.semslam_detect_dynamic(frame=frame, ctx=ctx)
     assert isinstance(dm, DynamicMask) and dm.detector == "yolact" and dm.mask.shape == frame.shape
+    moving = [i for i in inst if i.class_name in ("person", "dog")]
     union = np.zeros(frame.shape, bool)
-    for i in inst:
-        if i.class_name in ("person", "dog"):
-            union |= i.mask
-    assert np.array_equal(dm.mask, union)  # exactly the moving-class instances
+    for i in moving:
+        union |= i.mask
+    # with the score floor and depth gate off: exactly the moving-class instances
+    plain = type(det)({"device": "cpu", "moving_min_score": 0.0, "depth_gate_m": 0.0, "depth_gate_rel": 0.0})
+    assert np.array_equal(plain.semslam_detect_dynamic(frame=frame, ctx=ctx).mask, union)
+    # by default: the instances scoring at least moving_min_score, each without the pixels far from its median depth
+    strong = [i for i in moving if i.score >= det.cfg.moving_min_score]
+    assert strong, "no confident person in the test frame"
+    assert not (dm.mask & ~union).any()
+    for i in moving:
+        kept = dm.mask[i.mask].mean()
+        if i in strong:
+            assert kept > 0.5, (i.score, kept)
+        elif not any((j.mask & i.mask).any() for j in strong):
+            assert kept == 0.0, (i.score, kept)
     gt_person = frame.gt_labels == 11
     iou = (dm.mask & gt_person).sum() / max((dm.mask | gt_person).sum(), 1)
     print("moving-mask IoU with the ground-truth people:", iou)
@@ -401,6 +413,24 @@ def test_detector_plugin_contract(unseen_frames, shipped_detector):
     # nothing moving is in the mask when no moving class is configured
     still = type(det)({"device": "cpu", "moving_classes": []})
     assert not still.semslam_detect_dynamic(frame=frame, ctx=ctx).mask.any()
+
+
+def test_depth_gate_drops_the_background_a_mask_spills_onto():
+    from semslam_plugins.yolact import YolactDetector
+
+    det = YolactDetector({"device": "cpu"})
+    depth = np.full((60, 80), 4.0, np.float32)  # a wall at 4 m
+    depth[10:50, 30:45] = 2.0  # a person at 2 m
+    depth[20:25, 33:36] = 0.0  # no reading
+    mask = np.zeros((60, 80), bool)
+    mask[8:52, 26:49] = True  # a coarse mask: the person and a rim of wall
+    gated = det._depth_gate(depth, mask)
+    person = mask & (depth != 4.0)
+    assert np.array_equal(gated, person)  # the wall rim goes, the pixels without depth stay
+    det_off = YolactDetector({"device": "cpu", "depth_gate_m": 0.0, "depth_gate_rel": 0.0})
+    assert np.array_equal(det_off._depth_gate(depth, mask), mask)
+    far = np.where(mask, np.float32(2.0), np.float32(2.3))  # background within tolerance of 2 m (0.5 m): kept
+    assert np.array_equal(det._depth_gate(far, mask | (far > 0)), mask | (far > 0))
 
 
 def test_detector_options_are_validated():

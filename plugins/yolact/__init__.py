@@ -53,6 +53,9 @@ class YolactConfig(BaseModel):
     top_k: int = Field(30, ge=1)  # at most this many instances per frame
     moving_classes: list[str] = Field(default_factory=lambda: list(MOVING_CLASS_NAMES))  # rejected as dynamic
     dilate_px: int = Field(0, ge=0)  # grow the moving mask by this many pixels
+    moving_min_score: float = Field(0.4, ge=0.0, le=1.0)  # moving-class instances scoring less stay in the semantic map but are not rejected
+    depth_gate_m: float = Field(0.5, ge=0.0)  # a moving instance's pixels farther than this from its median depth are not rejected (0: off)
+    depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
     threads: int | None = Field(None, ge=1)  # torch CPU threads (default: torch's choice)
     mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
@@ -155,9 +158,10 @@ class YolactDetector:
         mask = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)
         for i in inst:
-            if i.class_name.lower() in self.moving:
-                mask |= i.mask
-                np.maximum(score, np.where(i.mask, np.float32(i.score), np.float32(0)), out=score)
+            if i.class_name.lower() in self.moving and i.score >= self.cfg.moving_min_score:
+                m = self._depth_gate(frame.depth, i.mask)
+                mask |= m
+                np.maximum(score, np.where(m, np.float32(i.score), np.float32(0)), out=score)
         if self.cfg.dilate_px and mask.any():
             k = 2 * self.cfg.dilate_px + 1
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
@@ -165,6 +169,21 @@ class YolactDetector:
             score = cv2.dilate(score, kernel)
             mask = grown
         return DynamicMask(self.name, mask, score)
+
+
+    def _depth_gate(self, depth: np.ndarray | None, m: np.ndarray) -> np.ndarray:
+        """The instance mask without the pixels far from its median depth: the background or
+        floor a coarse mask spills onto (pixels without depth are kept)."""
+        if depth is None or (self.cfg.depth_gate_m <= 0 and self.cfg.depth_gate_rel <= 0):
+            return m
+        z = depth[m]
+        z = z[np.isfinite(z) & (z > 0)]
+        if len(z) < 20:
+            return m
+        med = float(np.median(z))
+        tol = max(self.cfg.depth_gate_m, self.cfg.depth_gate_rel * med)
+        d = np.nan_to_num(depth, nan=0.0)
+        return m & ((d <= 0) | (np.abs(d - med) <= tol))
 
 
 @hookimpl
