@@ -90,6 +90,10 @@ default synthetic, oracle    5.64               4.38               -
 default synthetic, lk_vibe   5.69               5.42               -
 ===========================  =================  =================  =================
 
+The loop's figure is sensitive to the order of floating-point reductions: in
+``benchmarks/bench_backends.py``, which runs the other backends first in the same process,
+it reads 1.39 cm with 1e-4 and 1.88 cm with 5e-4 (150 frames alone: 1.45 and 1.78 cm).
+
 The pixel stride is given for a 640 px wide image and scales with the width: at
 320x240 a stride of 4 left ~4,800 points and KISS-ICP lost track on the synthetic
 loop (ATE 14.8 cm); with the scaled stride (2) it keeps 1.8 cm.
