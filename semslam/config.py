@@ -56,6 +56,7 @@ class SyntheticOptions(_Model):
 
 class FusionOptions(_Model):
     dilate_px: int = Field(5, ge=0)  # grow the fused dynamic mask by this many pixels
+    confirm_overlap: float = Field(0.2, ge=0.0, le=1.0)  # a detector's candidate region joins the fused mask when this fraction of it is in another detector's mask
 
 
 class RecordingOptions(_Model):

@@ -54,6 +54,7 @@ class YolactConfig(BaseModel):
     moving_classes: list[str] = Field(default_factory=lambda: list(MOVING_CLASS_NAMES))  # rejected as dynamic
     dilate_px: int = Field(0, ge=0)  # grow the moving mask by this many pixels
     moving_min_score: float = Field(0.4, ge=0.0, le=1.0)  # moving-class instances scoring less stay in the semantic map but are not rejected
+    confirm_below: float = Field(0.6, ge=0.0, le=1.0)  # beside other detectors, moving instances scoring less are rejected only where those confirm motion
     depth_gate_m: float = Field(0.5, ge=0.0)  # a moving instance's pixels farther than this from its median depth are not rejected (0: off)
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
@@ -156,19 +157,27 @@ class YolactDetector:
         inst = self.instances(frame)
         h, w = frame.rgb.shape[:2]
         mask = np.zeros((h, w), bool)
+        sure = np.zeros((h, w), bool)  # instances scoring at least confirm_below
+        unsure = np.zeros((h, w), bool)
         score = np.zeros((h, w), np.float32)
         for i in inst:
-            if i.class_name.lower() in self.moving and i.score >= self.cfg.moving_min_score:
-                m = self._depth_gate(frame.depth, i.mask)
+            if i.class_name.lower() not in self.moving:
+                continue
+            m = self._depth_gate(frame.depth, i.mask)
+            if i.score >= self.cfg.moving_min_score:
                 mask |= m
                 np.maximum(score, np.where(m, np.float32(i.score), np.float32(0)), out=score)
-        if self.cfg.dilate_px and mask.any():
+            if i.score >= self.cfg.confirm_below:
+                sure |= m
+            else:
+                unsure |= m
+        if self.cfg.dilate_px:
             k = 2 * self.cfg.dilate_px + 1
             kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-            grown = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+            grow = lambda a: cv2.dilate(a.view(np.uint8), kernel).view(bool) if a.any() else a  # noqa: E731
+            mask, sure, unsure = grow(mask), grow(sure), grow(unsure)
             score = cv2.dilate(score, kernel)
-            mask = grown
-        return DynamicMask(self.name, mask, score)
+        return DynamicMask(self.name, mask, score, candidates=unsure & ~sure)
 
 
     def _depth_gate(self, depth: np.ndarray | None, m: np.ndarray) -> np.ndarray:
