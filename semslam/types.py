@@ -90,16 +90,16 @@ class DynamicMask:
     detector: str
     mask: np.ndarray  # H x W bool
     score: np.ndarray | None = None  # optional H x W float confidence in [0, 1]
-    #: optional H x W bool: pixels of less certain verdicts that the fuser keeps only where
-    #: another detector confirms motion (a segmenter's low-scoring people, say). ``mask`` is
-    #: the detector's verdict on its own and may hold some of them.
-    candidates: np.ndarray | None = None
+    #: optional H x W bool regions of less certain verdicts (a segmenter's low-scoring
+    #: people, say), each of which the fuser keeps only where another detector confirms
+    #: motion in it. ``mask`` is the detector's verdict on its own and may hold some of them.
+    candidates: list[np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         if self.mask.dtype != bool:
             self.mask = self.mask.astype(bool)
-        if self.candidates is not None and self.candidates.dtype != bool:
-            self.candidates = self.candidates.astype(bool)
+        if self.candidates is not None:
+            self.candidates = [c if c.dtype == bool else c.astype(bool) for c in self.candidates]
 
 
 @dataclass

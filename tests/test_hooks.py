@@ -105,14 +105,16 @@ def test_default_fuser_confirms_candidate_regions_by_motion():
     motion[5:15, 5:15] = True  # a moving region another detector found
     seg = np.zeros(shape, bool)
     seg[20:30, 40:50] = True  # a confident person: joins as it is
-    cand = np.zeros(shape, bool)
-    cand[8:18, 8:18] = True  # an unsure person overlapping the motion: 49 of 100 px
-    cand[25:35, 5:15] = True  # an unsure person nothing moves in
+    near, still, wide = (np.zeros(shape, bool) for _ in range(3))
+    near[8:18, 8:18] = True  # an unsure person overlapping the motion: 49 of 100 px
+    still[25:35, 5:15] = True  # an unsure person nothing moves in
+    wide[8:40, 8:30] = True  # an unsure detection over both: 49 of 704 px move, judged on its own
+    cand = near | still
     a = DynamicMask("motion", motion)
-    b = DynamicMask("seg", seg | cand, candidates=cand)  # on its own it would reject both unsure people
+    b = DynamicMask("seg", seg | cand, candidates=[near, still, wide])  # on its own it would reject both unsure people
     fused = fuse([a, b], shape, confirm_overlap=0.2)
     assert fused[20:30, 40:50].all() and fused[8:18, 8:18].all() and fused[5:15, 5:15].all()
-    assert not fused[25:35, 5:15].any()
+    assert not fused[25:35, 5:15].any() and not fused[30:40, 20:30].any()
     assert not fuse([a, b], shape, confirm_overlap=0.6)[16:18, 16:18].any()  # 49 % is under 60 %: only the motion remains
     assert np.array_equal(fuse([b], shape, 0.2), b.mask)  # alone: the detector's own verdict
     assert np.array_equal(fuse([a, DynamicMask("x", seg)], shape, 0.2), motion | seg)  # no candidates: the union

@@ -158,26 +158,30 @@ class YolactDetector:
         h, w = frame.rgb.shape[:2]
         mask = np.zeros((h, w), bool)
         sure = np.zeros((h, w), bool)  # instances scoring at least confirm_below
-        unsure = np.zeros((h, w), bool)
+        unsure: list[np.ndarray] = []
         score = np.zeros((h, w), np.float32)
+        grow = self._grower()
         for i in inst:
             if i.class_name.lower() not in self.moving:
                 continue
-            m = self._depth_gate(frame.depth, i.mask)
+            m = grow(self._depth_gate(frame.depth, i.mask))
             if i.score >= self.cfg.moving_min_score:
                 mask |= m
                 np.maximum(score, np.where(m, np.float32(i.score), np.float32(0)), out=score)
             if i.score >= self.cfg.confirm_below:
                 sure |= m
             else:
-                unsure |= m
-        if self.cfg.dilate_px:
-            k = 2 * self.cfg.dilate_px + 1
-            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-            grow = lambda a: cv2.dilate(a.view(np.uint8), kernel).view(bool) if a.any() else a  # noqa: E731
-            mask, sure, unsure = grow(mask), grow(sure), grow(unsure)
-            score = cv2.dilate(score, kernel)
-        return DynamicMask(self.name, mask, score, candidates=unsure & ~sure)
+                unsure.append(m)
+        candidates = [c for c in (u & ~sure for u in unsure) if c.any()]
+        return DynamicMask(self.name, mask, score, candidates=candidates)
+
+    def _grower(self):
+        """Grows a mask by ``dilate_px`` (identity when 0)."""
+        if not self.cfg.dilate_px:
+            return lambda a: a
+        k = 2 * self.cfg.dilate_px + 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        return lambda a: cv2.dilate(a.view(np.uint8), kernel).view(bool) if a.any() else a
 
 
     def _depth_gate(self, depth: np.ndarray | None, m: np.ndarray) -> np.ndarray:
