@@ -2,7 +2,11 @@
 
 The detector segments every frame once (:func:`semslam_segment`) and marks the
 instances of "absolutely moving" classes (people, animals) as dynamic
-(:func:`semslam_detect_dynamic`), as the paper does. It loads the shipped
+(:func:`semslam_detect_dynamic`), as the paper does: those scoring at least
+``moving_min_score``, each without the pixels far from its median depth (a coarse mask's
+spill onto the wall or floor behind). Beside other detectors, people scoring under
+``confirm_below`` are *candidates* the fuser keeps only where another detector sees motion
+in them (:mod:`semslam_plugins.fusion`). It loads the shipped
 small model trained on semslam's synthetic scenes by default, or any official
 YOLACT checkpoint (``yolact_resnet50_54_800000.pth``, ``yolact_base_54_800000.pth``)
 or a model trained with ``semslam yolact train``.
