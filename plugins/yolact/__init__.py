@@ -58,7 +58,7 @@ class YolactConfig(BaseModel):
     moving_classes: list[str] = Field(default_factory=lambda: list(MOVING_CLASS_NAMES))  # rejected as dynamic
     dilate_px: int = Field(0, ge=0)  # grow the moving mask by this many pixels
     moving_min_score: float = Field(0.4, ge=0.0, le=1.0)  # moving-class instances scoring less stay in the semantic map but are not rejected
-    confirm_below: float = Field(0.6, ge=0.0, le=1.0)  # beside other detectors, moving instances scoring less are rejected only where those confirm motion
+    confirm_below: float = Field(0.6, ge=0.0, le=1.0)  # beside other detectors, moving instances scoring less are rejected only where those confirm motion (0: off)
     depth_gate_m: float = Field(0.5, ge=0.0)  # a moving instance's pixels farther than this from its median depth are not rejected (0: off)
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
@@ -186,7 +186,6 @@ class YolactDetector:
         k = 2 * self.cfg.dilate_px + 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
         return lambda a: cv2.dilate(a.view(np.uint8), kernel).view(bool) if a.any() else a
-
 
     def _depth_gate(self, depth: np.ndarray | None, m: np.ndarray) -> np.ndarray:
         """The instance mask without the pixels far from its median depth: the background or
