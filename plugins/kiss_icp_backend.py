@@ -71,7 +71,7 @@ costs accuracy: ATE 2.4 cm with every point, 3.2 cm with 1,500.
 
 ICP's convergence criterion sets how many of the 20 iterations a frame takes. KISS-ICP's
 1e-4 spends them on updates far below the depth noise; 5e-4 (the default) takes about a
-third less CPU for the same accuracy within the noise of the sequences (backend CPU ms per
+third less CPU for about the same accuracy, the synthetic loop excepted (below; backend CPU ms per
 frame with ``max_source_points`` 1,500; 7-Scenes 100 frames, detector ``none``; the close
 composite is 7-Scenes with 6 people walking 0.6-1.2 m ahead, ``semslam synth DIR --background
 ../shared/data/7scenes_000-099 --people 6 --mover-distance 0.6,1.2 --seed 1 --frames 100``;
