@@ -406,6 +406,13 @@ def test_detector_plugin_contract(unseen_frames, shipped_detector):
             assert kept > 0.5, (i.score, kept)
         elif not any((j.mask & i.mask).any() for j in strong):
             assert kept == 0.0, (i.score, kept)
+    # the people scoring under confirm_below are candidate regions for the fuser, one each, clear of the sure ones
+    sure = np.zeros(frame.shape, bool)
+    for i in moving:
+        if i.score >= det.cfg.confirm_below:
+            sure |= det._depth_gate(frame.depth, i.mask)
+    assert len(dm.candidates) <= sum(i.score < det.cfg.confirm_below for i in moving)
+    assert all(c.shape == frame.shape and c.any() and not (c & ~union).any() and not (c & sure).any() for c in dm.candidates)
     gt_person = frame.gt_labels == 11
     iou = (dm.mask & gt_person).sum() / max((dm.mask | gt_person).sum(), 1)
     print("moving-mask IoU with the ground-truth people:", iou)
