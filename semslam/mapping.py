@@ -96,6 +96,9 @@ class VoxelMap:
         self._n = 0
         self._tkeys = np.full(2048, _EMPTY, np.int64)  # hash table: voxel key per slot
         self._trows = np.zeros(2048, np.int64)  # buffer row per slot
+        # compile (or load) the growth kernel now: compiling it at the first growth, deep into
+        # a run, would add the compiler's memory there
+        _rehash(self._tkeys[:0], self._trows[:0], self._tkeys, self._trows)
         self._alloc(1024)
 
     def _alloc(self, cap: int) -> None:
