@@ -16,10 +16,15 @@ from semslam.recording import Recorder
 from .plugins import probe
 
 FRAMES = 600
-#: allowed growth of resident memory from the first half of the run to the second, beyond the map's own
+#: allowed growth of the memory Python and numpy hold (tracemalloc's count: every array, no
+#: native allocator noise) from the first half of the run to the second, beyond the map's own
 #: growth. One 160x120 frame (RGB, depth, masks) is about 0.2 MB, so keeping every frame of the
 #: second half would add about 60 MB; per-frame metrics and the trajectory add well under 2 MB.
-BOUND_MB = 12.0
+BOUND_MB = 8.0
+#: the same for resident memory, whose native part (rerun's batcher and file writer threads,
+#: their allocator arenas) steps up and down by up to about 40 MB at random frames: a looser
+#: bound that still catches frames kept in native memory
+RSS_BOUND_MB = 50.0
 
 
 def _peak_rss_mb() -> float:
@@ -52,14 +57,18 @@ def _measure(out_dir: str, queue) -> None:
     pipe = Pipeline(cfg)
     pipe.observers.append(Recorder(pipe.out_dir / "recording.rrd"))
     voxel_map = pipe.writers[0].map
-    samples: dict[int, tuple[float, float | None, int]] = {}
+    samples: dict[int, tuple[float, float | None, int, int]] = {}
+    import tracemalloc
+
+    tracemalloc.start()
 
     def progress(done: int, total: int) -> None:
         probe.CALLS.clear()  # the probe plugin's call log is the test's own, not the pipeline's
         if done >= FRAMES // 2 and done % 20 == 0:
-            samples[done] = (_peak_rss_mb(), _rss_mb(), voxel_map.nbytes())
+            samples[done] = (_peak_rss_mb(), _rss_mb(), voxel_map.nbytes(), tracemalloc.get_traced_memory()[0])
 
     summary = pipe.run(progress=progress)
+    tracemalloc.stop()
     queue.put((summary.metrics["frames"], samples))
 
 
@@ -76,16 +85,19 @@ def test_memory_follows_the_map_not_the_frame_count(tmp_path: Path):
     proc.join(timeout=60)
     assert proc.exitcode == 0
     assert frames == FRAMES
-    # resident memory over the second half: rerun's batcher holds up to a second of chunks at a
-    # time, so single samples (and the process's peak) jump by tens of MB and fall back; the
-    # medians of the first and last thirds of the second half show whether memory keeps growing
+    # over the second half, the medians of its first and last thirds show whether memory keeps growing
     keys = sorted(samples)
     third = max(1, len(keys) // 3)
     early, late = keys[:third], keys[-third:]
     map_growth = (samples[late[-1]][2] - samples[early[0]][2]) / 2**20
+
+    def growth(values: dict[int, float]) -> float:
+        return float(np.median([values[k] for k in late]) - np.median([values[k] for k in early]))
+
+    traced = {k: samples[k][3] / 2**20 for k in keys}
+    assert growth(traced) - map_growth < BOUND_MB, f"Python/numpy memory grew {growth(traced):.1f} MB over the second half (map {map_growth:.1f} MB): {traced}"
     rss = {k: samples[k][1] if samples[k][1] is not None else samples[k][0] for k in keys}
-    growth = float(np.median([rss[k] for k in late]) - np.median([rss[k] for k in early]))
-    assert growth - map_growth < BOUND_MB, f"RSS grew {growth:.1f} MB over the second half (map {map_growth:.1f} MB): {rss}"
+    assert growth(rss) - map_growth < RSS_BOUND_MB, f"RSS grew {growth(rss):.1f} MB over the second half (map {map_growth:.1f} MB): {rss}"
     assert (tmp_path / "run" / "recording.rrd").stat().st_size > 0
 
 
