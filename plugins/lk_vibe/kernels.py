@@ -116,11 +116,11 @@ def depth_change(
     rx = np.empty(W)
     for x in range(W):
         rx[x] = (x - cx) / fx
+    bx, by, bz = Rt[0, 0], Rt[1, 0], Rt[2, 0]
     for y in range(H):
         ry = (y - cy) / fy
-        # R^T ray = a + rx * b, per row
+        # R^T ray = a + rx * b, a per row
         ax, ay, az = Rt[0, 1] * ry + Rt[0, 2], Rt[1, 1] * ry + Rt[1, 2], Rt[2, 1] * ry + Rt[2, 2]
-        bx, by, bz = Rt[0, 0], Rt[1, 0], Rt[2, 0]
         for x in range(W):
             d = z[y, x]
             moved_in[y, x] = False
