@@ -89,7 +89,7 @@ class StageCPU:
         self.reader_clock: int | None = None
         self._reader_last = 0.0
         self.map_points = 0.0
-        self.warm_at: tuple[float, float, float] | None = None  # (wall, process CPU, reader CPU) when the warm-up ended
+        self.warm_at: tuple[float, float] | None = None  # (wall, process CPU) when the warm-up ended
 
     def _reader(self) -> float:
         if self.reader_clock is not None:
@@ -112,7 +112,7 @@ class StageCPU:
     def frame_finished(self) -> None:
         self.frames_seen += 1
         if self.frames_seen == self.warmup:
-            self.warm_at = (time.perf_counter(), time.process_time(), self._reader())
+            self.warm_at = (time.perf_counter(), time.process_time())
 
 
 def _make_stage_cpu(warmup: int = 0):
@@ -151,11 +151,11 @@ def _make_stage_cpu(warmup: int = 0):
         def semslam_run_start(self, run):
             self.loop_start = (time.perf_counter(), time.process_time())
             if self.warmup == 0:
-                self.warm_at = (*self.loop_start, 0.0)
+                self.warm_at = self.loop_start
 
         @hookimpl(tryfirst=True)
         def semslam_run_end(self, run):
-            self.loop_end = (time.perf_counter(), time.process_time(), self._reader())
+            self.loop_end = (time.perf_counter(), time.process_time())
 
     return _Impl(warmup)
 
@@ -269,9 +269,9 @@ def child(spec: dict) -> dict:
     done = max(int(m["frames"]), 1)
     warmup = stage_cpu.warmup if stage_cpu.warm_at is not None and done > stage_cpu.warmup else 0
     if warmup == 0:  # too short a run to leave anything out
-        stage_cpu.warm_at = (*stage_cpu.loop_start, 0.0)
+        stage_cpu.warm_at = stage_cpu.loop_start
     timed = done - warmup
-    (w0, c0, _), (w1, c1, _) = stage_cpu.warm_at, stage_cpu.loop_end
+    (w0, c0), (w1, c1) = stage_cpu.warm_at, stage_cpu.loop_end
     rrd = summary.out_dir / "recording.rrd"
     wall_ms: dict[str, float] = {}
     for line in (summary.out_dir / "per_frame.jsonl").read_text().splitlines()[warmup:]:
@@ -349,7 +349,7 @@ def table(rows: list[dict]) -> str:
     return markdown_table(lines, head)
 
 
-def _timed(r: dict) -> int:
+def _timed_frames(r: dict) -> int:
     return r["frames"] - r.get("warmup_frames", 0)
 
 
@@ -360,7 +360,7 @@ def overheads(rows: list[dict]) -> list[str]:
         if name.endswith("+rec") and (data, name[: -len("+rec")]) in by:
             b = by[(data, name[: -len("+rec")])]
             cpu = r["cpu_ms_per_frame"] / b["cpu_ms_per_frame"] - 1
-            wall = (r["wall_s"] / _timed(r)) / (b["wall_s"] / _timed(b)) - 1
+            wall = (r["wall_s"] / _timed_frames(r)) / (b["wall_s"] / _timed_frames(b)) - 1
             out.append(f"recording overhead, {name} on {data}: {100 * cpu:+.1f} % CPU, {100 * wall:+.1f} % wall (vs {b['config']})")
     return out
 
