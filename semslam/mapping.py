@@ -143,7 +143,7 @@ class VoxelMap:
         self._n = _integrate(pts, self.voxel, cols, cid, self._tkeys, self._trows, self._n, self._acc, self._votes)
 
     def _sel(self, min_count: int) -> np.ndarray:
-        return self.count >= min_count
+        return self._acc[: self._n, 6] >= min_count  # the count column itself, no integer copy
 
     def points(self, min_count: int = 1) -> np.ndarray:
         a = self._acc[: self._n][self._sel(min_count)]
