@@ -283,3 +283,9 @@ def _hidden_behind_real(comp, i, real_d) -> bool:
     r = c._renderer.render(c.poses[i], None, dyn)
     hidden = r.hit & (real_d > 0) & (r.depth > real_d + 0.05)
     return bool(hidden.sum() > 50)
+
+
+def test_a_plant_with_a_tall_pot_and_a_short_stem_builds():
+    """Seed 1382 draws such a plant (its scene once failed to build)."""
+    s = SyntheticSequence(SyntheticOptions(seed=1382, frames=2, width=W, height=H, people=1))
+    assert s.frame(0).rgb.shape == (H, W, 3)

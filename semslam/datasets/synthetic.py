@@ -988,7 +988,7 @@ def _furniture(kind: str, rng: np.random.Generator, M: Materials) -> tuple[list[
         out.append((cylinder_mesh(pr * 0.75, ph, 18, r_top=pr), m1))
         leaves = M.add(rng)
         leaves2 = M.add(rng)
-        top = rng.uniform(0.5, 1.6)
+        top = max(rng.uniform(0.5, 1.6), ph + 0.1)  # a tall pot under a short stem: leaves sit on the pot
         out.append((cylinder_mesh(0.02, top - ph * 0.5, 8).transformed(_tf(t=(0, 0, ph * 0.5))), m2))
         for k in range(int(rng.integers(3, 8))):
             r = rng.uniform(0.12, 0.3) * (0.5 + top / 2)
