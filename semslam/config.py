@@ -88,6 +88,7 @@ class RunConfig(BaseSettings):
     fusion: FusionOptions = Field(default_factory=FusionOptions)
     recording: RecordingOptions = Field(default_factory=RecordingOptions)
     components: dict[str, dict[str, Any]] = Field(default_factory=dict)  # per-component options by name
+    blas_threads: int = Field(1, ge=0)  # BLAS threads (numpy's and OpenCV's OpenBLAS) during a run; 0: the libraries' own default
 
     @field_validator("detectors", "writers", mode="before")
     @classmethod

@@ -221,6 +221,7 @@ class Pipeline:
         done = 0
         frames_log = open(out / "per_frame.jsonl", "a" if resume else "w")
         stop = _DeferredInterrupt()
+        blas = _limit_blas_threads(cfg.blas_threads)
         try:
             stop.install()
             hook.semslam_run_start(run=run)
@@ -265,6 +266,8 @@ class Pipeline:
         finally:
             stop.uninstall()
             frames_log.close()
+            if blas is not None:
+                blas.restore_original_limits()
         wall = time.perf_counter() - t_loop
         _drop_unfinished_frame(run)
         close = getattr(self.source, "close", None)
@@ -419,6 +422,21 @@ class _DeferredInterrupt:
     def check(self) -> None:
         if self.count:
             raise KeyboardInterrupt
+
+
+def _limit_blas_threads(n: int):
+    """Limit the BLAS libraries' threads for the run (``None`` when ``n`` is 0: left as they are).
+
+    semslam's matrix products are tall and thin (N x 3 point clouds): a second BLAS thread does
+    not speed them up, and OpenBLAS's idle threads spin between calls, taking a core from the
+    frame reader and the odometry (7-Scenes, lk_vibe + kiss_icp + recording: 101 against 60 ms
+    of CPU per frame; ``benchmarks/README.md``).
+    """
+    if n <= 0:
+        return None
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=n, user_api="blas")
 
 
 def _drop_unfinished_frame(run: RunContext) -> None:

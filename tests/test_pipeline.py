@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from semslam import runner
+from semslam import hookimpl, runner
 from semslam.config import RunConfig, build_config
 from semslam.recording import read_entities
 
@@ -126,3 +126,29 @@ def test_tum_export_of_a_crowded_synthetic_sequence_oracle_beats_none(tmp_path):
         res[det] = runner.run(cfg).metrics
     assert res["oracle"]["mask_f1"] == 1.0 and res["none"]["mask_recall"] == 0.0
     assert res["oracle"]["ate_rmse_m"] < 0.5 * res["none"]["ate_rmse_m"], res
+
+
+class _BlasThreads:
+    """Observer noting the BLAS libraries' thread counts while frames are processed."""
+
+    def __init__(self) -> None:
+        self.seen: set[int] = set()
+
+    @hookimpl
+    def semslam_frame_done(self, result, ctx) -> None:
+        from threadpoolctl import threadpool_info
+
+        self.seen |= {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+
+@pytest.mark.parametrize("limit", [1, 0])
+def test_blas_threads_are_limited_during_the_run_and_restored_after(tmp_path, limit):
+    from threadpoolctl import threadpool_info
+
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert before, "numpy links no BLAS that threadpoolctl sees"
+    probe = _BlasThreads()
+    runner.run(_cfg(tmp_path, writers=[], recording={"enabled": False}, source_options={"frames": 3}, blas_threads=limit), observers=[probe])
+    assert probe.seen == ({1} if limit else set(before.values()))
+    after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert {k: after[k] for k in before} == before  # libraries loaded by the run (OpenCV's) are listed too
