@@ -243,6 +243,7 @@ def child(spec: dict) -> dict:
     logging.disable(logging.WARNING)
     det, odo, writers, rec = CONFIGS[spec["config"]]
     cfg = build_config(
+        spec.get("config_file"),
         source=spec["source"],
         detectors=det,
         odometry=odo,
@@ -377,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
     ap.add_argument("--repeat", type=int, default=1, help="runs per configuration; the table shows the median run by CPU per frame (run-to-run spread is several %%)")
     ap.add_argument("--warmup", type=int, default=5, help="first frames of each run left out of the per-frame figures (their wall time is the warm-up column)")
+    ap.add_argument("--config", type=Path, default=None, help="YAML run config applied to every configuration (e.g. component options); the table's configurations override its detectors, odometry, writers and recording")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -388,6 +390,12 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [c for c in [*configs, *a.long_configs.split(",")] if c.strip() and c.strip() not in CONFIGS]
     if unknown:
         ap.error(f"unknown configuration(s): {', '.join(unknown)}")
+    config_file = None
+    if a.config is not None:
+        from semslam.config import build_config
+
+        build_config(a.config)  # a bad file fails here, naming it, not in every child
+        config_file = str(a.config.resolve())
     tmp = tempfile.TemporaryDirectory(prefix="semslam-bench-")
     root = Path(tmp.name)
     data_dir = a.data_dir or root / "data"
@@ -398,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for data, folder in datasets.items():
         for name in configs:
-            spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}")}
+            spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}"), "config_file": config_file}
             runs = sorted((run_child(spec) for _ in range(max(1, a.repeat))), key=lambda r: r["cpu_ms_per_frame"])
             r = runs[len(runs) // 2]  # the median run by CPU per frame
             r["repeats"] = [round(x["cpu_ms_per_frame"], 1) for x in runs]
@@ -412,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     longs = []
     for name in [c.strip() for c in a.long_configs.split(",") if c.strip()] if long_frames > 0 else []:
-        spec = {"config": name, "data": "synthetic looped 320x240", "source": str(datasets["synthetic"]), "frames": long_frames, "loop": True, "scale": 0.5, "out": str(root / f"long-{name}")}
+        spec = {"config": name, "data": "synthetic looped 320x240", "source": str(datasets["synthetic"]), "frames": long_frames, "loop": True, "scale": 0.5, "out": str(root / f"long-{name}"), "config_file": config_file}
         print(f"\nmemory run: {name}, {long_frames} frames ...", flush=True)
         long = run_child(spec)
         longs.append(long)
