@@ -47,9 +47,43 @@ class Intrinsics:
         )
 
 
+class Deferred:
+    """A frame field a source fills on first use: ``Frame(..., gt_labels=Deferred(load))``.
+
+    ``load()`` runs when the field is first read (at most once; its result replaces it), so
+    ground truth that no stage reads is never decoded.
+    """
+
+    __slots__ = ("load",)
+
+    def __init__(self, load) -> None:
+        self.load = load
+
+
+class _DeferredField:
+    """Dataclass field descriptor that resolves a :class:`Deferred` value when read."""
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.attr = f"_{name}_value"
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return None  # the field's default
+        v = obj.__dict__.get(self.attr)
+        if isinstance(v, Deferred):
+            v = obj.__dict__[self.attr] = v.load()
+        return v
+
+    def __set__(self, obj, value) -> None:
+        obj.__dict__[self.attr] = value
+
+
 @dataclass
 class Frame:
-    """One synchronised RGB-D frame, with whatever ground truth the source knows."""
+    """One synchronised RGB-D frame, with whatever ground truth the source knows.
+
+    ``gt_labels`` and ``gt_instances`` may be given as :class:`Deferred` loaders.
+    """
 
     index: int  # 0-based position in the stream
     timestamp: float  # seconds (sensor time)
@@ -58,8 +92,8 @@ class Frame:
     intrinsics: Intrinsics
     gt_pose: np.ndarray | None = None  # 4x4 camera-to-world
     gt_dynamic: np.ndarray | None = None  # H x W bool, True = moving
-    gt_labels: np.ndarray | None = None  # H x W uint16 semantic class ids
-    gt_instances: np.ndarray | None = None  # H x W int32 instance ids (0 = none)
+    gt_labels: np.ndarray | None = _DeferredField()  # H x W uint16 semantic class ids
+    gt_instances: np.ndarray | None = _DeferredField()  # H x W int32 instance ids (0 = none)
     rgb_name: str | None = None  # the timestamp string as written in rgb.txt
     extras: dict[str, Any] = field(default_factory=dict)
 

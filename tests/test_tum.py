@@ -88,3 +88,27 @@ def test_bad_trajectory_line_names_file_and_line(tmp_path):
     p.write_text("# header\n0.0 1 2 3 0 0 0 1\n0.1 1 2 3\n")
     with pytest.raises(SourceError, match=r"gt.txt:3"):
         read_trajectory(p)
+
+
+def test_labels_are_decoded_only_when_read_and_a_bad_one_is_named(tiny_tum):
+    import cv2
+
+    from semslam.types import Deferred
+
+    (tiny_tum / "labels").mkdir()
+    (tiny_tum / "instances").mkdir()
+    lab = np.zeros((480, 640), np.uint16)
+    lab[10:20, 30:50] = 7
+    cv2.imwrite(str(tiny_tum / "labels" / "1.033333.png"), lab)
+    cv2.imwrite(str(tiny_tum / "instances" / "1.033333.png"), (lab > 0).astype(np.uint16) * 3)
+    cv2.imwrite(str(tiny_tum / "labels" / "1.066667.png"), np.zeros((240, 320), np.uint16))  # wrong size
+    seq = TumSequence(tiny_tum)
+    f = seq.frame(1)
+    assert isinstance(f.__dict__["_gt_labels_value"], Deferred)  # not decoded yet
+    assert f.gt_labels.dtype == np.uint16 and np.array_equal(f.gt_labels, lab)
+    assert f.gt_instances.dtype == np.int32 and int(f.gt_instances.sum()) == 3 * 200
+    assert not isinstance(f.__dict__["_gt_labels_value"], Deferred)  # decoded once, kept
+    assert seq.frame(0).gt_labels is None  # no file for frame 0
+    bad = seq.frame(2)  # reading the frame does not decode its labels ...
+    with pytest.raises(FrameError, match=r"labels/1\.066667\.png.*expected a single-channel 640x480"):
+        _ = bad.gt_labels  # ... reading them does

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import re
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -25,7 +26,7 @@ import numpy as np
 
 from semslam.config import SourceOptions
 from semslam.errors import FrameError, SourceError
-from semslam.types import Frame, Intrinsics
+from semslam.types import Deferred, Frame, Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -335,11 +336,18 @@ class TumSequence:
             p = self.folder / "masks" / f"{r.name}.png"
             if p.is_file():
                 frame.gt_dynamic = self._read_image(p, cv2.IMREAD_GRAYSCALE, "mask") > 127
-        if self.has_labels:
+        if self.has_labels:  # decoded when a stage first reads them (most runs never do)
             p = self.folder / "labels" / f"{r.name}.png"
             if p.is_file():
-                frame.gt_labels = self._read_image(p, cv2.IMREAD_UNCHANGED, "labels").astype(np.uint16, copy=False)
+                frame.gt_labels = Deferred(partial(self._read_label_image, p, "labels", np.uint16, frame.shape))
             p = self.folder / "instances" / f"{r.name}.png"
             if p.is_file():
-                frame.gt_instances = self._read_image(p, cv2.IMREAD_UNCHANGED, "instances").astype(np.int32)
+                frame.gt_instances = Deferred(partial(self._read_label_image, p, "instances", np.int32, frame.shape))
         return frame
+
+    @classmethod
+    def _read_label_image(cls, path: Path, what: str, dtype, shape: tuple[int, int]) -> np.ndarray:
+        img = cls._read_image(path, cv2.IMREAD_UNCHANGED, what)
+        if img.shape != shape:
+            raise FrameError(f"{path}: {what} image has shape {img.shape}, expected a single-channel {shape[1]}x{shape[0]} image like the rgb", path=str(path))
+        return img.astype(dtype, copy=False)
