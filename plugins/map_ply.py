@@ -7,7 +7,7 @@ from pydantic import Field
 
 from semslam import hookimpl
 from semslam.config import ComponentOptions, validate_options
-from semslam.geometry import backproject, label_image, transform
+from semslam.geometry import label_image
 from semslam.mapping import VoxelMap, write_ply
 
 
@@ -33,9 +33,8 @@ class PointMapWriter:
     def semslam_update_map(self, frame, pose, static_mask, ctx):
         if self.cfg.keyframes_only and not pose.info.get("keyframe", True):
             return
-        pts, vs, us = backproject(frame.depth, frame.intrinsics, static_mask, self.cfg.stride, depth_max=self.cfg.depth_max)
-        labels = label_image(frame.shape, ctx.instances)[vs, us] if ctx.instances else None
-        self.map.integrate(transform(pose.pose, pts), frame.rgb[vs, us], labels)
+        labels = label_image(frame.shape, ctx.instances) if ctx.instances else None
+        self.map.integrate_depth(frame.depth, frame.intrinsics, pose.pose, frame.rgb, static_mask, labels, self.cfg.stride, depth_max=self.cfg.depth_max)
         rec = ctx.run.config.recording
         if frame.index % rec.map_every == 0:
             self._log(ctx.log, rec.map_max_points)

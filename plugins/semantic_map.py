@@ -26,7 +26,6 @@ from pydantic import Field
 from semslam import hookimpl
 from semslam.classes import BY_ID, class_color
 from semslam.config import ComponentOptions, validate_options
-from semslam.geometry import backproject, transform
 from semslam.map_metrics import GroundTruthRecorder, SceneTruth, evaluate_objects, evaluate_points, render_panels, synthetic_sequence_for
 from semslam.mapping import VoxelMap, write_ply
 from semslam.objects import DatabaseConfig, Detection, LiftConfig, ObjectDatabase, lift_instances
@@ -150,9 +149,7 @@ class SemanticMapWriter:
             return
         c = self.cfg
         dets = lifted(frame, pose, static_mask, ctx, c.lift)
-        pts, vs, us = backproject(frame.depth, frame.intrinsics, static_mask, c.stride, depth_max=c.depth_max)
-        labels = label_image(frame.shape, dets)[vs, us]
-        self.map.integrate(transform(pose.pose, pts), frame.rgb[vs, us], labels)
+        self.map.integrate_depth(frame.depth, frame.intrinsics, pose.pose, frame.rgb, static_mask, label_image(frame.shape, dets), c.stride, depth_max=c.depth_max)
         ctx.metrics["semantic_map_points"] = float(len(self.map))
         every = c.log_every or ctx.run.config.recording.map_every
         if ctx.log.enabled and frame.index % every == 0:

@@ -85,6 +85,59 @@ def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
     return n
 
 
+@njit(cache=True, nogil=True)
+def _integrate_depth(depth, mask, stride, fx, fy, cx, cy, dmin, dmax, T, rgb, labels, voxel, keys, rows, n, acc, votes):
+    """:func:`_integrate` of the pixels on a ``stride`` grid, lifted and moved to the world in
+    the same pass: what ``backproject``, ``transform`` and ``integrate`` do in three (and with
+    three temporary arrays). Returns the new number of rows."""
+    mask_h = len(keys) - 1
+    shift = 64 - int(np.log2(len(keys)))
+    has_mask = mask.shape[0] > 0
+    has_labels = labels.shape[0] > 0
+    last_key, last_row = _EMPTY, 0
+    for v in range(0, depth.shape[0], stride):
+        for u in range(0, depth.shape[1], stride):
+            d = depth[v, u]
+            if not (d > dmin and d < dmax) or (has_mask and not mask[v, u]):  # NaN fails both tests
+                continue
+            z = np.float64(d)
+            x = (u - cx) * z / fx
+            y = (v - cy) * z / fy
+            wx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
+            wy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
+            wz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
+            key = ((np.int64(np.floor(wx / voxel)) + _OFF) << 42) | ((np.int64(np.floor(wy / voxel)) + _OFF) << 21) | (np.int64(np.floor(wz / voxel)) + _OFF)
+            if key == last_key:
+                r = last_row
+            else:
+                h = _slot(key, shift, mask_h)
+                while True:
+                    k = keys[h]
+                    if k == key:
+                        r = rows[h]
+                        break
+                    if k == _EMPTY:
+                        keys[h] = key
+                        rows[h] = n
+                        r = n
+                        n += 1
+                        break
+                    h = (h + 1) & mask_h
+                last_key, last_row = key, r
+            acc[r, 0] += wx
+            acc[r, 1] += wy
+            acc[r, 2] += wz
+            for c in range(3):
+                acc[r, 3 + c] += rgb[v, u, c]
+            acc[r, 6] += 1.0
+            if has_labels:
+                cid = min(np.int64(labels[v, u]), votes.shape[1] - 1)
+                w = votes[r, cid]
+                if w < 65535:
+                    votes[r, cid] = w + 1
+    return n
+
+
 class VoxelMap:
     """Voxel-hashed accumulator. Per-voxel data lives in append-only buffers (amortised
     doubling); an open-addressing hash table (linear probing, compiled) maps voxel keys
@@ -141,6 +194,32 @@ class VoxelMap:
             raise ValueError(f"{len(pts)} points, {len(cols)} colours and {len(cid) if class_ids is not None else len(pts)} class ids")
         self._reserve(len(pts))
         self._n = _integrate(pts, self.voxel, cols, cid, self._tkeys, self._trows, self._n, self._acc, self._votes)
+
+    def integrate_depth(self, depth: np.ndarray, intr, pose: np.ndarray, rgb: np.ndarray, mask: np.ndarray | None = None, labels: np.ndarray | None = None, stride: int = 1, depth_min: float = 0.05, depth_max: float = np.inf) -> None:
+        """Integrate a depth image's pixels on a ``stride`` grid, in one compiled pass.
+
+        The same as ``integrate(transform(pose, pts), rgb[vs, us], labels[vs, us])`` with
+        ``pts, vs, us = backproject(depth, intr, mask, stride, depth_min, depth_max)``.
+
+        :param depth: H x W metres (float32); pixels outside ``(depth_min, depth_max)`` (compared in
+          float32, as numpy compares the float32 image with them) or not finite are skipped.
+        :param pose: 4 x 4 camera-to-world transform.
+        :param rgb: H x W x 3 uint8 colours.
+        :param mask: optional H x W bool, pixels to use.
+        :param labels: optional H x W class ids (uint16).
+        """
+        h, w = depth.shape
+        if rgb.shape[:2] != (h, w) or (mask is not None and mask.shape != (h, w)) or (labels is not None and labels.shape != (h, w)):
+            raise ValueError(f"depth {depth.shape}, rgb {rgb.shape}, mask {None if mask is None else mask.shape} and labels {None if labels is None else labels.shape} differ in size")
+        stride = max(1, int(stride))
+        self._reserve(((h + stride - 1) // stride) * ((w + stride - 1) // stride))
+        m = np.ascontiguousarray(mask, np.bool_) if mask is not None else np.zeros((0, 0), np.bool_)
+        lab = np.ascontiguousarray(labels, np.uint16) if labels is not None else np.zeros((0, 0), np.uint16)
+        T = np.ascontiguousarray(pose, np.float64)
+        self._n = _integrate_depth(
+            np.ascontiguousarray(depth, np.float32), m, stride, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), np.float32(depth_min), np.float32(depth_max),
+            T, np.ascontiguousarray(rgb, np.uint8), lab, self.voxel, self._tkeys, self._trows, self._n, self._acc, self._votes,
+        )
 
     def _sel(self, min_count: int) -> np.ndarray:
         return self._acc[: self._n, 6] >= min_count  # the count column itself, no integer copy

@@ -101,6 +101,43 @@ def test_memory_follows_the_map_not_the_frame_count(tmp_path: Path):
     assert (tmp_path / "run" / "recording.rrd").stat().st_size > 0
 
 
+def test_voxel_map_integrates_depth_images_like_backproject_transform_integrate():
+    """The one-pass depth integration gives the same voxels, sums and votes as lifting,
+    moving and integrating the points in numpy (invalid depth, a mask, labels, a stride)."""
+    from scipy.spatial.transform import Rotation
+
+    from semslam.geometry import backproject
+    from semslam.mapping import VoxelMap
+    from semslam.types import Intrinsics
+
+    rng = np.random.default_rng(5)
+    h, w = 120, 160
+    intr = Intrinsics(fx=130.0, fy=128.0, cx=79.3, cy=60.1, width=w, height=h)
+    a, b = VoxelMap(0.03), VoxelMap(0.03)
+    for f in range(4):
+        depth = (1.0 + 3.0 * rng.random((h, w))).astype(np.float32)
+        depth[rng.random((h, w)) < 0.1] = 0.0
+        depth[rng.random((h, w)) < 0.02] = np.nan
+        depth[:3] = 4.5  # beyond depth_max
+        rgb = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+        mask = rng.random((h, w)) > 0.3
+        labels = rng.integers(0, a.n_classes + 3, (h, w)).astype(np.uint16)  # some beyond the last class
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.3).as_matrix()
+        T[:3, 3] = rng.normal(size=3)
+        stride = 1 + f % 2
+        pts, vs, us = backproject(depth, intr, mask, stride, depth_max=4.0)
+        R, t = T[:3, :3], T[:3, 3]
+        world = np.stack([R[i, 0] * pts[:, 0] + R[i, 1] * pts[:, 1] + R[i, 2] * pts[:, 2] + t[i] for i in range(3)], 1)  # the kernel's order of operations
+        a.integrate(world, rgb[vs, us], labels[vs, us])
+        b.integrate_depth(depth, intr, T, rgb, mask, labels, stride=stride, depth_max=4.0)
+    assert len(a) == len(b) > 1000
+    np.testing.assert_array_equal(a._acc[: len(a)], b._acc[: len(b)])
+    np.testing.assert_array_equal(a._votes[: len(a)], b._votes[: len(b)])
+    with pytest.raises(ValueError, match="differ in size"):
+        b.integrate_depth(depth, intr, T, rgb[:, :-1])
+
+
 def test_voxel_map_matches_its_numpy_definition():
     """The hashed voxel map (through several table growths) holds, per voxel of the points
     given so far, their count, mean position, mean colour and majority class."""
