@@ -104,14 +104,39 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from numba import njit
 from pydantic import Field
 
 from semslam import hookimpl
 from semslam.config import ComponentOptions, validate_options
-from semslam.geometry import backproject
 from semslam.types import PoseEstimate
 
 log = logging.getLogger(__name__)
+
+
+@njit(cache=True, nogil=True)
+def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax):
+    """Camera-frame points of the pixels on a ``stride`` grid with ``zmin < depth < zmax``
+    (compared in float32, like ``backproject``) whose distance from the camera lies in
+    ``(rmin, rmax)`` (kiss-icp's own range filter), in raster order."""
+    h, w = depth.shape
+    out = np.empty((((h + stride - 1) // stride) * ((w + stride - 1) // stride), 3))
+    n = 0
+    for v in range(0, h, stride):
+        for u in range(0, w, stride):
+            d = depth[v, u]
+            if not (d > zmin and d < zmax) or not mask[v, u]:  # NaN fails both tests
+                continue
+            z = np.float64(d)
+            x = (u - cx) * z / fx
+            y = (v - cy) * z / fy
+            r = np.sqrt(x * x + y * y + z * z)
+            if r < rmax and r > rmin:
+                out[n, 0] = x
+                out[n, 1] = y
+                out[n, 2] = z
+                n += 1
+    return out[:n]
 
 
 class KissICPOptions(ComponentOptions):
@@ -161,10 +186,13 @@ class KissICPOdometry:
         )
 
     def points(self, frame, static_mask) -> np.ndarray:
-        """Camera-frame points (N, 3) of the static, in-range pixels on the stride grid."""
+        """Camera-frame points (N, 3) of the static, in-range pixels on the stride grid: the
+        points of ``backproject`` (depth within the range) that kiss-icp's preprocessing keeps
+        (distance within the range; no deskewing), lifted and filtered in one compiled pass."""
         stride = max(1, round(self.cfg.stride * frame.depth.shape[1] / 640))  # the same point density at any image size
-        pts, _, _ = backproject(frame.depth, frame.intrinsics, static_mask, stride=stride, depth_min=self.cfg.min_range, depth_max=self.cfg.max_range)
-        return pts
+        k, c = frame.intrinsics, self.cfg
+        mask = np.ones(frame.depth.shape, np.bool_) if static_mask is None else np.ascontiguousarray(static_mask, np.bool_)
+        return _lift_in_range(np.ascontiguousarray(frame.depth, np.float32), mask, stride, float(k.fx), float(k.fy), float(k.cx), float(k.cy), np.float32(c.min_range), np.float32(c.max_range), float(c.min_range), float(c.max_range))
 
     @hookimpl
     def semslam_estimate_pose(self, frame, static_mask, ctx):
@@ -191,8 +219,7 @@ class KissICPOdometry:
     def _register(self, pts: np.ndarray) -> tuple[bool, float]:
         """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result."""
         k = self._kiss
-        frame = k.preprocessor.preprocess(pts, np.zeros(len(pts)), k.last_delta)
-        source, frame_down = k.voxelize(frame)
+        source, frame_down = k.voxelize(pts)  # pts are kiss-icp's preprocessed frame already (points())
         cap = self.cfg.max_source_points
         if cap and len(source) > cap:  # ICP's cost is iterations x points: an even subset of a deep room's points
             source = source[np.linspace(0, len(source) - 1, cap).astype(np.int64)]

@@ -47,6 +47,29 @@ def test_kiss_icp_config_is_built_for_depth_and_validated():
         KissICPOdometry({"min_range": 2.0, "max_range": 1.0})
 
 
+def test_kiss_icp_points_are_kiss_icps_preprocessed_backprojection(seven_scenes):
+    """The one-pass lifting gives what kiss-icp's own preprocessing of the backprojected
+    points gives (depth and distance within the range), in the same order."""
+    from kiss_icp.kiss_icp import KissICP
+
+    from semslam.datasets.tum import TumSequence
+    from semslam.geometry import backproject
+    from semslam_plugins.kiss_icp_backend import KissICPOdometry
+
+    od = KissICPOdometry({"max_range": 2.5, "min_range": 0.6})  # both limits cut real pixels here
+    pre = KissICP(od.kiss_config()).preprocessor
+    rng = np.random.default_rng(0)
+    for i in (0, 40):
+        f = TumSequence(seven_scenes).frame(i)
+        f.depth[rng.random(f.depth.shape) < 0.01] = np.nan
+        mask = rng.random(f.depth.shape) > 0.2
+        pts, _, _ = backproject(f.depth, f.intrinsics, mask, stride=4, depth_min=0.6, depth_max=2.5)
+        want = pre.preprocess(pts, np.zeros(len(pts)), np.eye(4))
+        got = od.points(f, mask)
+        assert 1000 < len(got) < len(pts)  # the distance limit drops points the depth limit keeps
+        np.testing.assert_array_equal(got, want)
+
+
 def test_keyframe_graph_on_real_frames_and_its_recording(tmp_path, seven_scenes):
     from semslam.recording import read_entities
 
