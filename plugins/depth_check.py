@@ -331,7 +331,7 @@ class DepthCheckDetector:
     @hookimpl
     def semslam_detect_dynamic(self, frame: Frame, ctx) -> DynamicMask:
         mask, res, info = self.detect(frame, ctx.run)
-        if res is not None and ctx.log.enabled:
+        if res is not None and ctx.log.wants(_BASE):
             L = ctx.log
             if len(res.uv):
                 L.points2d(f"{_BASE}/flagged", res.uv.astype(np.float32), colors=[(240, 40, 40)], radii=1.5)

@@ -260,7 +260,7 @@ class DSSLAMDetector:
     @hookimpl
     def semslam_detect_dynamic(self, frame: Frame, ctx) -> DynamicMask:
         mask, chk, info = self.detect(frame, ctx)
-        if chk is not None and ctx.log.enabled:
+        if chk is not None and ctx.log.wants(_BASE):
             self._log(ctx, chk, info)
         if chk is not None:
             ctx.metrics["dsslam_moving_points"] = float(chk.moving.sum())

@@ -35,8 +35,13 @@ class FrameLog:
         self.muted = muted  # entity-path prefixes dropped for this frame (e.g. intermediates on off-frames)
         self.items: list[LogItem] = []
 
+    def wants(self, path: str) -> bool:
+        """Whether items under ``path`` are kept this frame: check it before computing what only
+        a log item needs (a warped image, say)."""
+        return self.enabled and not (self.muted and path.startswith(self.muted))
+
     def _add(self, kind: str, path: str, static: bool = False, **data: Any) -> None:
-        if self.enabled and not (self.muted and path.startswith(self.muted)):
+        if self.wants(path):
             self.items.append(LogItem(kind, path, data, static))
 
     def image(self, path: str, rgb: np.ndarray, jpeg_quality: int | None = 80) -> None:

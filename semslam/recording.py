@@ -251,10 +251,10 @@ class Recorder:
                 self._scalar(f"metrics/{k}", f.index, f.timestamp, v)
         for k, v in result.timings_ms.items():
             self._scalar(f"timings/{k}_ms", f.index, f.timestamp, v)
+        self.log_items(ctx.log, at=(f.index, f.timestamp))
         self._frames_since_flush += 1
         if self._frames_since_flush >= SCALAR_FLUSH_FRAMES:
             self._flush_scalars()
-        self.log_items(ctx.log)
 
     @hookimpl(trylast=True)
     def semslam_write_outputs(self, run, out_dir):
@@ -298,8 +298,13 @@ class Recorder:
         if len(self._gt) >= 2:
             self.rec.log(self._p("world/trajectory/ground_truth"), rr.LineStrips3D([np.asarray(self._gt)], colors=[(40, 200, 40)], radii=0.005))
 
-    def log_items(self, flog: FrameLog) -> None:
+    def log_items(self, flog: FrameLog, at: tuple[int, float] | None = None) -> None:
+        """Log a frame's items; given the frame's ``(index, timestamp)``, its scalars join the
+        column batches of the per-frame metrics instead of a ``log`` call each."""
         for item in flog.items:
+            if at is not None and item.kind == "scalar" and not item.static:
+                self._scalar(item.path, at[0], at[1], item.data["value"])  # a float already (FrameLog.scalar)
+                continue
             try:
                 self.rec.log(self._p(item.path), _archetype(item), static=item.static)
             except Exception as e:  # noqa: BLE001 - a bad log item must not end the run

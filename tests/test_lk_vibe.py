@@ -357,6 +357,10 @@ def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
     off = FrameLog(enabled=False)
     d.semslam_detect_dynamic(frame=frame, ctx=FrameContext(run=None, frame=frame, log=off))  # type: ignore[arg-type]
     assert off.items == []
+    # nor on frames whose intermediates are muted (recording.intermediates_every)
+    muted = FrameLog(muted=("detectors/",))
+    d.semslam_detect_dynamic(frame=frame, ctx=FrameContext(run=None, frame=frame, log=muted))  # type: ignore[arg-type]
+    assert muted.items == [] and not muted.wants("detectors/lk_vibe") and muted.wants("world/camera")
 
 
 def test_skipping_vibe_under_depth_growing_leaves_the_mask_unchanged():

@@ -65,6 +65,13 @@ def test_results_contract_and_recording(tmp_path):
         assert path in ents, path
     assert any("EncodedImage" in c for c in ents["world/camera/image/rgb"])
     assert any("Transform3D" in c for c in ents["world/camera"])
+    # a stage's scalars (sent in column batches) sit at their frames, with their values
+    from semslam.plots import read_recording_series
+
+    px = read_recording_series(out / "recording.rrd", roots=("detectors",))["detectors/probe/pixels"]
+    assert px.frames.tolist() == list(range(8))
+    assert np.allclose(px.times, np.arange(8) / 30)
+    assert np.all(px.values > 0)
 
 
 def test_rerun_cli_verifies_the_recording(tmp_path):

@@ -108,7 +108,7 @@ class LKViBeDetector:
         mask = self.detect(frame.rgb, frame.depth, frame.intrinsics)
         ms = (time.perf_counter() - t0) * 1e3
         log_ = getattr(ctx, "log", None)
-        if log_ is not None and log_.enabled:
+        if log_ is not None and log_.wants(f"detectors/{self.name}"):
             self._log(log_, ms)
         return DynamicMask(self.name, mask)
 
