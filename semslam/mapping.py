@@ -45,6 +45,22 @@ def _rehash(old_keys, old_rows, keys, rows):
 
 
 @njit(cache=True, nogil=True)
+def _row(key, keys, rows, n, shift, mask):
+    """The buffer row of voxel ``key`` (linear probing from its slot), given the next free row
+    ``n`` for a new voxel; returns the row and the new ``n``."""
+    h = _slot(key, shift, mask)
+    while True:
+        k = keys[h]
+        if k == key:
+            return rows[h], n
+        if k == _EMPTY:
+            keys[h] = key
+            rows[h] = n
+            return n, n + 1
+        h = (h + 1) & mask
+
+
+@njit(cache=True, nogil=True)
 def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
     """Accumulate each point into its voxel's row (a new row for a new voxel); returns the
     new number of rows. The caller guarantees room for every point to be new."""
@@ -60,19 +76,7 @@ def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
         if key == last_key:  # neighbouring pixels often share a voxel
             r = last_row
         else:
-            h = _slot(key, shift, mask)
-            while True:
-                k = keys[h]
-                if k == key:
-                    r = rows[h]
-                    break
-                if k == _EMPTY:
-                    keys[h] = key
-                    rows[h] = n
-                    r = n
-                    n += 1
-                    break
-                h = (h + 1) & mask
+            r, n = _row(key, keys, rows, n, shift, mask)
             last_key, last_row = key, r
         for c in range(3):
             acc[r, c] += pts[i, c]
@@ -110,19 +114,7 @@ def _integrate_depth(depth, mask, stride, fx, fy, cx, cy, dmin, dmax, T, rgb, la
             if key == last_key:
                 r = last_row
             else:
-                h = _slot(key, shift, mask_h)
-                while True:
-                    k = keys[h]
-                    if k == key:
-                        r = rows[h]
-                        break
-                    if k == _EMPTY:
-                        keys[h] = key
-                        rows[h] = n
-                        r = n
-                        n += 1
-                        break
-                    h = (h + 1) & mask_h
+                r, n = _row(key, keys, rows, n, shift, mask_h)
                 last_key, last_row = key, r
             acc[r, 0] += wx
             acc[r, 1] += wy
