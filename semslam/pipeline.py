@@ -241,7 +241,14 @@ class Pipeline:
                     self._process(frame, ctx, {}, warm_up=True)
                     continue
                 timings = {"read": read_ms}
-                fused, pose = self._process(frame, ctx, timings)
+                try:
+                    fused, pose = self._process(frame, ctx, timings)
+                except FrameError as e:  # a stage read a deferred part of the frame (its labels) that is bad
+                    if cfg.source_options.on_bad_frame == "error":
+                        raise
+                    run.frames_skipped += 1
+                    log.warning("skipping frame %d: %s", i, e)
+                    continue
                 if masks_dir is not None:
                     _write_mask(safe_join(masks_dir, f"{frame.stamp_name}.png"), fused)
                 result = FrameResult(frame, ctx.masks, fused, ctx.instances, pose, timings, ctx.metrics)

@@ -78,6 +78,24 @@ def test_corrupt_frame_is_skipped_and_counted(tmp_path, tiny_tum):
     assert len(_lines(tmp_path / "o2" / "trajectory.tum")) == 3
 
 
+def test_a_corrupt_label_image_skips_its_frame_when_a_stage_reads_it(tmp_path):
+    """Labels are decoded when a stage first reads them; a bad one then counts as a bad frame."""
+    from semslam.datasets.synthetic import SyntheticSequence
+    from semslam.datasets.tum_writer import export_tum
+
+    tum = export_tum(SyntheticSequence({"frames": 6, "width": 160, "height": 120, "seed": 2}), tmp_path / "tum")
+    (tum / "labels" / "0.066667.png").write_bytes(b"\x89PNG garbage")
+    cfg = dict(source=str(tum), detectors=["gt_labels"], odometry="ground_truth", writers=[], recording={"enabled": False})
+    s = runner.run(build_config(**cfg, out=tmp_path / "o"))
+    assert s.metrics["frames"] == 5 and s.metrics["frames_skipped"] == 1
+    with pytest.raises(Exception, match=r"labels/0\.066667\.png: cannot decode labels"):
+        runner.run(build_config(**cfg, out=tmp_path / "o2", source_options={"on_bad_frame": "error"}))
+    assert len(_lines(tmp_path / "o2" / "trajectory.tum")) == 2  # the frames before it
+    # no stage reads the labels: the bad file goes unnoticed
+    s = runner.run(build_config(**{**cfg, "detectors": ["none"]}, out=tmp_path / "o3", source_options={"on_bad_frame": "error"}))
+    assert s.metrics["frames"] == 6 and s.metrics["frames_skipped"] == 0
+
+
 def test_frames_with_no_valid_depth_coast_on_the_motion_model(tmp_path, tiny_tum):
     for name in ("1.133333", "1.166667"):
         cv2.imwrite(str(tiny_tum / "depth" / f"{name}.png"), np.zeros((480, 640), np.uint16))
