@@ -122,7 +122,7 @@ class DatabaseConfig(ComponentOptions):
     free_fraction: float = Field(0.5, ge=0, le=1)  # free space through this fraction of points contradicts it
     depth_tol: float = Field(0.04, gt=0)  # depth agreement tolerance: depth_tol + depth_tol_quad * z^2 (m)
     depth_tol_quad: float = Field(0.006, ge=0)
-    depth_max: float = Field(4.0, gt=0)  # objects farther than this are not checked (m)
+    depth_max: float = Field(5.0, gt=0)  # object points farther than this are not checked (m); beyond lifting's 4 m, so an object lifted from its near side can still be contradicted
     carve_margin: float = Field(0.1, ge=0)  # a point is seen through when depth lies this much beyond tolerance
     carve_after: int = Field(2, ge=1)  # frames of see-through evidence before a point is carved
     history: int = Field(32, ge=1)  # score history kept per object
