@@ -300,6 +300,18 @@ def test_short_training_lowers_the_loss_and_resumes(tmp_path):
     assert any("epoch_done" in r for r in lines) and all(np.isfinite(r.get("total", 0)) for r in lines)
     with pytest.raises(PluginError, match="no checkpoint"):
         train(data, tmp_path / "empty", TrainOptions(epochs=1, resume=True, **opts))
+    # an exported file keeps the training metadata, naming the file a run started from without its folder
+    from typer.testing import CliRunner
+
+    from semslam.cli import app
+
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    ckpt["options"]["init"] = str(tmp_path / "somewhere" / "previous.pt")
+    torch.save(ckpt, out / "last.pt")
+    r = CliRunner().invoke(app, ["yolact", "export", str(out / "last.pt"), str(tmp_path / "shipped.pt"), "--mask-threshold", "0.4"])
+    assert r.exit_code == 0, r.output
+    meta = load_weights(tmp_path / "shipped.pt").meta
+    assert meta["epochs"] == 6 and meta["mask_threshold"] == 0.4 and meta["options"]["init"] == "previous.pt"
 
 
 def test_augmentation_keeps_masks_and_boxes_consistent():

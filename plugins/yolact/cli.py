@@ -160,6 +160,9 @@ def export(
         else:
             model = load_weights(checkpoint)
             meta = dict(getattr(model, "meta", {}))
+    opts = meta.get("options")
+    if isinstance(opts, dict):  # a shipped file names the files it started from, not where they lay
+        meta["options"] = {k: Path(v).name if k in ("init", "resume") and isinstance(v, str) and v else v for k, v in opts.items()}
     if mask_threshold is not None:
         meta["mask_threshold"] = float(mask_threshold)
     if metrics is not None:
