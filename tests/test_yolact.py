@@ -17,7 +17,7 @@ from semslam_plugins.yolact.model import Yolact, count_parameters
 from semslam_plugins.yolact.render import coco_annotation, write_coco
 from semslam_plugins.yolact.weights import WeightsError, infer_arch, load_weights, save_official, save_weights
 
-SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_small_synth.pt"
+SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_small_synth_320.pt"  # the default
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
 SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.77 on these frames (random weights: 0)
 SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.54
@@ -354,7 +354,21 @@ def shipped_detector():
         pytest.fail(f"the shipped model {SHIPPED} is missing")
     from semslam_plugins.yolact import YolactDetector
 
-    return YolactDetector({"device": "cpu"})  # the detector's defaults
+    det = YolactDetector({"device": "cpu"})  # the detector's defaults
+    assert det.weights.resolve() == SHIPPED.resolve()
+    return det
+
+
+def test_every_shipped_weights_file_loads_and_carries_its_record():
+    files = sorted(SHIPPED.parent.glob("*.pt"))
+    assert SHIPPED in files and len(files) >= 2
+    for f in files:
+        model = load_weights(f)
+        meta = model.meta
+        assert model.arch.input_size in (256, 320) and model.arch.num_classes == 10, f  # 9 classes and background
+        assert meta["validation"]["mask"]["AP50"] > 0.3 and 0 < meta["mask_threshold"] < 1, f
+        text = json.dumps(meta)
+        assert not any(p in text for p in ("/tmp/", "/work/", "/home/", "/root/")), (f, text)  # no machine's folders
 
 
 def test_shipped_model_ap_on_unseen_seeds(unseen_frames, shipped_detector, tmp_path):

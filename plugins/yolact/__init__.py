@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 __version__ = "0.1.0"
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "yolact_small_synth.pt"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "yolact_small_synth_320.pt"  # the small model at a 320 input; yolact_small_synth.pt: 256, faster
 
 #: COCO names that have a semslam counterpart under another name
 COCO_TO_SEMSLAM = {"couch": "sofa", "potted plant": "plant", "dining table": "table", "tv": "tv"}
