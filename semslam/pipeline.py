@@ -221,8 +221,9 @@ class Pipeline:
         done = 0
         frames_log = open(out / "per_frame.jsonl", "a" if resume else "w")
         stop = _DeferredInterrupt()
-        blas = _limit_blas_threads(cfg.blas_threads)
+        blas = None
         try:
+            blas = _limit_blas_threads(cfg.blas_threads)
             stop.install()
             hook.semslam_run_start(run=run)
             warm = start - 1 if resume and start > 0 else None
