@@ -97,6 +97,28 @@ it reads 1.39 cm with 1e-4 and 1.88 cm with 5e-4 (150 frames alone: 1.45 and 1.7
 The pixel stride is given for a 640 px wide image and scales with the width: at
 320x240 a stride of 4 left ~4,800 points and KISS-ICP lost track on the synthetic
 loop (ATE 14.8 cm); with the scaled stride (2) it keeps 1.8 cm.
+
+``map_every`` adds only every n-th registered frame to the local map (kiss-icp adds every
+frame); every frame is still registered against it. At 30 frames/s a neighbouring frame adds
+little the map lacks, and fewer, older map points measured less drift (ATE cm, the options
+above otherwise; seeds 11 and 13
+are synthetic sequences no option was chosen on, 90 frames, ``oracle``,
+``semslam run synthetic --seed S -n 90 -d oracle -o kiss_icp``):
+
+===========================  ============  ============  =====  =====
+ATE (cm)                     1             2 (default)   3      4
+===========================  ============  ============  =====  =====
+7-Scenes                     1.03          0.98          0.91   0.89
+close composite, lk_vibe     1.54          1.52          1.59   1.49
+default synthetic, oracle    4.38          3.66          2.66   2.16
+default synthetic, lk_vibe   5.42          3.66          -      -
+synthetic loop 320x240       1.88          1.31          1.54   1.85
+synthetic loop 640x480       1.37          1.38          1.52   1.50
+synthetic seed 11 / 13       1.68 / 2.26   1.32 / 1.38   -      -
+===========================  ============  ============  =====  =====
+
+2 is better than 1 on every row but the 640x480 loop (0.01 cm worse), where 3 and 4 lose
+more; it also halves the map updates (3.2 ms each in the deep synthetic rooms).
 """
 
 from __future__ import annotations
@@ -154,6 +176,7 @@ class KissICPOptions(ComponentOptions):
     min_points: int = Field(300, ge=3)  # fewer static points: coast on the constant-velocity model (tracking failure)
     max_step_m: float = Field(0.25, gt=0)  # a frame-to-frame jump larger than this counts as a failure and is rejected
     max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
+    map_every: int = Field(2, ge=1)  # add every n-th registered frame to the local map (kiss-icp: 1); registration still runs on every frame
 
 
 class KissICPOdometry:
@@ -170,6 +193,7 @@ class KissICPOdometry:
             raise ConfigError(f"component {self.name!r}: max_range ({self.cfg.max_range}) must exceed min_range ({self.cfg.min_range})")
         self._kiss = None
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
+        self._since_map = 0  # registered frames since the last one added to the local map
 
     def kiss_config(self):
         """The :class:`kiss_icp.config.KISSConfig` these options stand for."""
@@ -234,7 +258,10 @@ class KissICPOdometry:
         if not np.all(np.isfinite(new_pose)) or jump > self.cfg.max_step_m:
             return False, jump
         k.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
-        k.local_map.update(frame_down, new_pose)
+        self._since_map += 1
+        if k.local_map.empty() or self._since_map >= self.cfg.map_every:
+            k.local_map.update(frame_down, new_pose)
+            self._since_map = 0
         k.last_delta = step
         k.last_pose = new_pose
         return True, jump

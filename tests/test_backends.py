@@ -47,6 +47,29 @@ def test_kiss_icp_config_is_built_for_depth_and_validated():
         KissICPOdometry({"min_range": 2.0, "max_range": 1.0})
 
 
+def test_kiss_icp_adds_every_nth_registered_frame_to_its_map(seven_scenes):
+    """With map_every 3 only frames 0, 3, 6 enter the local map: after frame 1 and 2 it holds
+    frame 0's points, after frame 3 more; every frame is still registered."""
+    from types import SimpleNamespace
+
+    from semslam.datasets.tum import TumSequence
+    from semslam_plugins.kiss_icp_backend import KissICPOdometry
+
+    seq = TumSequence(seven_scenes)
+    sizes = {}
+    for every in (1, 3):
+        od = KissICPOdometry({"map_every": every})
+        sizes[every] = []
+        for i in range(5):
+            f = seq.frame(i)
+            pose = od.semslam_estimate_pose(frame=f, static_mask=np.ones(f.depth.shape, bool), ctx=SimpleNamespace(metrics={}))
+            assert pose.ok
+            sizes[every].append(len(od._kiss.local_map.point_cloud()))
+    s1, s3 = sizes[1], sizes[3]
+    assert s3[0] == s1[0] and s3[1] == s3[2] == s3[0] and s3[3] > s3[2] and s3[4] == s3[3]
+    assert s1[1] > s1[0]  # every frame adds to the map by default of kiss-icp
+
+
 def test_kiss_icp_points_are_kiss_icps_preprocessed_backprojection(seven_scenes):
     """The one-pass lifting gives what kiss-icp's own preprocessing of the backprojected
     points gives (depth and distance within the range), in the same order."""
