@@ -45,6 +45,12 @@ def _rehash(old_keys, old_rows, keys, rows):
 
 
 @njit(cache=True, nogil=True)
+def _key(x, y, z, voxel):
+    """:func:`voxel_keys` of one point, for the compiled kernels."""
+    return ((np.int64(np.floor(x / voxel)) + _OFF) << 42) | ((np.int64(np.floor(y / voxel)) + _OFF) << 21) | (np.int64(np.floor(z / voxel)) + _OFF)
+
+
+@njit(cache=True, nogil=True)
 def _row(key, keys, rows, n, shift, mask):
     """The buffer row of voxel ``key`` (linear probing from its slot), given the next free row
     ``n`` for a new voxel; returns the row and the new ``n``."""
@@ -69,10 +75,7 @@ def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
     has_cids = len(cids) > 0
     last_key, last_row = _EMPTY, 0
     for i in range(len(pts)):
-        ix = np.int64(np.floor(pts[i, 0] / voxel)) + _OFF
-        iy = np.int64(np.floor(pts[i, 1] / voxel)) + _OFF
-        iz = np.int64(np.floor(pts[i, 2] / voxel)) + _OFF
-        key = (ix << 42) | (iy << 21) | iz
+        key = _key(pts[i, 0], pts[i, 1], pts[i, 2], voxel)
         if key == last_key:  # neighbouring pixels often share a voxel
             r = last_row
         else:
@@ -110,7 +113,7 @@ def _integrate_depth(depth, mask, stride, fx, fy, cx, cy, dmin, dmax, T, rgb, la
             wx = T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3]
             wy = T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3]
             wz = T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3]
-            key = ((np.int64(np.floor(wx / voxel)) + _OFF) << 42) | ((np.int64(np.floor(wy / voxel)) + _OFF) << 21) | (np.int64(np.floor(wz / voxel)) + _OFF)
+            key = _key(wx, wy, wz, voxel)
             if key == last_key:
                 r = last_row
             else:
