@@ -192,14 +192,15 @@ class YolactDetector:
         floor a coarse mask spills onto (pixels without depth are kept)."""
         if depth is None or (self.cfg.depth_gate_m <= 0 and self.cfg.depth_gate_rel <= 0):
             return m
-        z = depth[m]
-        z = z[np.isfinite(z) & (z > 0)]
+        zm = depth[m]  # only the instance's pixels are judged
+        z = zm[np.isfinite(zm) & (zm > 0)]
         if len(z) < 20:
             return m
         med = float(np.median(z))
         tol = max(self.cfg.depth_gate_m, self.cfg.depth_gate_rel * med)
-        d = np.nan_to_num(depth, nan=0.0)
-        return m & ((d <= 0) | (np.abs(d - med) <= tol))
+        out = m.copy()
+        out[m] = ~(zm > 0) | (np.abs(zm - med) <= tol)  # no reading (0, NaN) kept; +inf is far
+        return out
 
 
 @hookimpl
