@@ -76,7 +76,7 @@ frame with ``max_source_points`` 1,500; 7-Scenes 100 frames, detector ``none``; 
 composite is 7-Scenes with 6 people walking 0.6-1.2 m ahead, ``semslam synth DIR --background
 ../shared/data/7scenes_000-099 --people 6 --mover-distance 0.6,1.2 --seed 1 --frames 100``;
 the synthetic loop has 90 frames, ``oracle``; the default synthetic sequence is the benchmark
-suite's export, 100 frames):
+suite's export, 100 frames; all with ``map_every`` 1, below):
 
 ===========================  =================  =================  =================
 ATE (cm)                     1e-4               5e-4 (default)     1e-3
