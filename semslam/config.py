@@ -69,6 +69,7 @@ class RecordingOptions(_Model):
     map_every: int = Field(30, ge=1)  # log the growing map (and trajectories) every n frames
     map_max_points: int = Field(40_000, ge=1000)  # cap on logged map points (a random subset)
     intermediates_every: int = Field(3, ge=1)  # log detectors' own intermediates (detectors/...) every n frames
+    batch_frames: int = Field(30, ge=1)  # send images, masks, transforms and scalars in column batches of n frames (about a second; 1: every frame)
 
 
 class RunConfig(BaseSettings):

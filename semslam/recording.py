@@ -21,18 +21,28 @@ Entity paths (all runs):
 =====================================  ==============================================
 
 Timelines: ``frame`` (sequence index) and ``time`` (sensor timestamp, seconds).
+
+The per-frame images, masks, depth, camera poses and scalars are held and sent as column
+batches (``send_columns``), one per entity every ``recording.batch_frames`` frames (30, about a
+second of a 30 Hz camera), and the RGB frames are JPEG-encoded on a worker thread while the
+next frames are processed: a ``log`` call per item and frame cost the run's own thread 5.6 ms
+of a 7-Scenes frame, the batches 2.7 ms. A live viewer sees these rows up to a batch late; a
+run that stops, interrupted or failing, sends what it holds when it writes its outputs.
 """
 
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.components import ImageBufferBatch
 
 from semslam.classes import CLASSES
 from semslam.hookspecs import hookimpl
@@ -161,9 +171,33 @@ def _batcher_config() -> rr.ChunkBatcherConfig:
     return rr.ChunkBatcherConfig(flush_tick=tick, flush_num_bytes=size)
 
 
-#: per-frame scalars (metrics, timings) are sent in column batches of this many frames; an
-#: interrupted run sends what it holds when it writes its outputs
-SCALAR_FLUSH_FRAMES = 10
+def _blob_column(arrays: list[np.ndarray]) -> pa.Array:
+    """Image buffers as one Arrow column, one row per array, over a single concatenated copy
+    (rerun's own conversion copies each buffer twice more)."""
+    flat = np.concatenate([np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays])
+    offsets = np.zeros(len(arrays) + 1, np.int32)
+    np.cumsum([a.nbytes for a in arrays], out=offsets[1:])
+    inner = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=ImageBufferBatch._ARROW_DATATYPE)
+
+
+def _formats(arrays: list[np.ndarray]) -> list[rr.encodings.ImageFormat]:
+    return [rr.encodings.ImageFormat(width=a.shape[1], height=a.shape[0], channel_datatype=rr.encodings.ChannelDatatype.from_np_dtype(a.dtype)) for a in arrays]
+
+
+def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
+    return np.clip(np.nan_to_num(depth_m) * 1000.0, 0, 65535).astype(np.uint16)
+
+
+class _Rows:
+    """One entity's rows of a batched kind (``jpeg``, ``mask``, ``depth``, ``transform``) not sent yet."""
+
+    __slots__ = ("frames", "stamps", "data")
+
+    def __init__(self) -> None:
+        self.frames: list[int] = []
+        self.stamps: list[float] = []
+        self.data: list[Any] = []
 
 
 def _jpeg(img: np.ndarray, quality: int) -> bytes:
@@ -192,7 +226,9 @@ class Recorder:
         self.application_id = application_id
         self.cfg = None
         self._scalars: dict[str, tuple[list[int], list[float], list[float]]] = {}  # path -> frames, stamps, values not sent yet
+        self._rows: dict[tuple[str, str], _Rows] = {}  # (kind, path) -> images, masks, depth, transforms not sent yet
         self._frames_since_flush = 0
+        self._encoder: ThreadPoolExecutor | None = None
 
     def _p(self, path: str) -> str:
         return f"{self.prefix}/{path}" if self.prefix else path
@@ -202,6 +238,7 @@ class Recorder:
     @hookimpl
     def semslam_run_start(self, run) -> None:
         self.cfg = run.config.recording
+        self._encoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="semslam-jpeg")
         if self.rec is None:
             self.rec = rr.RecordingStream(self.application_id, recording_id=run.out_dir.name, batcher_config=_batcher_config())
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -224,26 +261,27 @@ class Recorder:
     def semslam_frame_done(self, result, ctx) -> None:
         rec, cfg = self.rec, self.cfg
         f = result.frame
+        at = (f.index, float(f.timestamp))
         rec.set_time("frame", sequence=f.index)
-        rec.set_time("time", duration=float(f.timestamp))
+        rec.set_time("time", duration=at[1])
         T = result.pose.pose
-        rec.log(self._p("world/camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        rec.log(self._p("world/camera/image/rgb"), rr.EncodedImage(contents=_jpeg(f.rgb, cfg.jpeg_quality), media_type="image/jpeg"))
+        self._row("transform", "world/camera", at, T)
+        self._row("jpeg", "world/camera/image/rgb", at, self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality))
         if cfg.log_depth and f.index % cfg.depth_every == 0:
             d = f.depth
-            if cfg.depth_scale != 1.0:
+            if self._depth_size == (d.shape[1] // 2, d.shape[0] // 2) and d.shape[1] % 2 == d.shape[0] % 2 == 0:
+                d = d[::2, ::2]  # what INTER_NEAREST picks at half size, without resampling
+            elif cfg.depth_scale != 1.0:
                 d = cv2.resize(d, self._depth_size, interpolation=cv2.INTER_NEAREST)
-            mm = np.clip(np.nan_to_num(d) * 1000.0, 0, 65535).astype(np.uint16)
-            rec.log(self._p("world/camera/depth/image"), rr.DepthImage(mm, meter=1000.0))
+            self._row("depth", "world/camera/depth/image", at, _depth_mm(d))
         if cfg.log_masks:
             for m in result.masks:
-                rec.log(self._p(f"world/camera/image/dynamic/{m.detector}"), rr.SegmentationImage(m.mask.astype(np.uint8)))
-            rec.log(self._p("world/camera/image/dynamic/fused"), rr.SegmentationImage(result.fused_mask.astype(np.uint8)))
+                self._row("mask", f"world/camera/image/dynamic/{m.detector}", at, m.mask.astype(np.uint8))
+            self._row("mask", "world/camera/image/dynamic/fused", at, result.fused_mask.astype(np.uint8))
         self._est.append(T[:3, 3].copy())
         if f.gt_pose is not None:
             self._gt.append(f.gt_pose[:3, 3].copy())
-            G = f.gt_pose
-            rec.log(self._p("world/ground_truth_camera"), rr.Transform3D(translation=G[:3, 3], mat3x3=G[:3, :3]))
+            self._row("transform", "world/ground_truth_camera", at, f.gt_pose)
         if f.index % cfg.map_every == 0:
             self._log_trajectories()
         for k, v in result.metrics.items():
@@ -251,10 +289,10 @@ class Recorder:
                 self._scalar(f"metrics/{k}", f.index, f.timestamp, v)
         for k, v in result.timings_ms.items():
             self._scalar(f"timings/{k}_ms", f.index, f.timestamp, v)
-        self.log_items(ctx.log, at=(f.index, f.timestamp))
+        self.log_items(ctx.log, at=at)
         self._frames_since_flush += 1
-        if self._frames_since_flush >= SCALAR_FLUSH_FRAMES:
-            self._flush_scalars()
+        if self._frames_since_flush >= cfg.batch_frames:
+            self._flush()
 
     @hookimpl(trylast=True)
     def semslam_write_outputs(self, run, out_dir):
@@ -262,7 +300,12 @@ class Recorder:
             return []
         if run.trajectory:
             self._est = [p.pose[:3, 3] for p in run.trajectory]
-        self._flush_scalars()
+        try:
+            self._flush(wait=True)
+        finally:
+            if self._encoder is not None:
+                self._encoder.shutdown(wait=True)
+                self._encoder = None
         self._log_trajectories()
         self.log_items(run.static_log)
         if self._own_stream:
@@ -279,18 +322,67 @@ class Recorder:
         col[1].append(float(stamp))
         col[2].append(float(value))
 
-    def _flush_scalars(self) -> None:
-        """Send the buffered per-frame scalars, one column batch per entity (far cheaper than a
-        ``log`` call per value and frame)."""
+    def _row(self, kind: str, path: str, at: tuple[int, float], data: Any) -> None:
+        rows = self._rows.get((kind, path))
+        if rows is None:
+            rows = self._rows[(kind, path)] = _Rows()
+        rows.frames.append(at[0])
+        rows.stamps.append(at[1])
+        rows.data.append(data)
+
+    def _flush(self, wait: bool = False) -> None:
+        """Send the rows held since the last flush: one column batch per entity (far cheaper
+        than a ``log`` call per value and frame; images and masks go over as one buffer).
+        JPEG images still being encoded wait for the next flush unless ``wait``."""
         for path, (frames, stamps, values) in self._scalars.items():
             if frames:
-                self.rec.send_columns(
-                    self._p(path),
-                    indexes=[rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time", duration=stamps)],
-                    columns=rr.Scalars.columns(scalars=values),
-                )
+                self._send(path, frames, stamps, rr.Scalars.columns(scalars=values))
         self._scalars = {}
+        rows_by_entity, self._rows = self._rows, {}
+        for (kind, path), rows in rows_by_entity.items():
+            data = rows.data
+            if kind == "jpeg":
+                ready = len(data) if wait else next((i for i, d in enumerate(data) if isinstance(d, Future) and not d.done()), len(data))
+                if ready < len(data):  # keep the rest, in order, for the next flush
+                    later = self._rows[(kind, path)] = _Rows()
+                    later.frames, later.stamps, later.data = rows.frames[ready:], rows.stamps[ready:], data[ready:]
+                    rows.frames, rows.stamps, data = rows.frames[:ready], rows.stamps[:ready], data[:ready]
+                if not data:
+                    continue
+                blobs = [d.result() if isinstance(d, Future) else d for d in data]
+                cols = rr.EncodedImage.columns(blob=blobs, media_type=["image/jpeg"] * len(blobs))
+            elif kind == "mask":
+                cols = rr.SegmentationImage.columns(buffer=_blob_column(data), format=_formats(data))
+            elif kind == "depth":
+                cols = rr.DepthImage.columns(buffer=_blob_column(data), format=_formats(data), meter=[1000.0] * len(data))
+            elif kind == "transform":
+                Ts = np.asarray(data, dtype=float)
+                cols = rr.Transform3D.columns(translation=Ts[:, :3, 3], mat3x3=Ts[:, :3, :3])
+            else:  # pragma: no cover - _row's callers name the kinds above
+                raise ValueError(f"unknown row kind {kind!r}")
+            self._send(path, rows.frames, rows.stamps, cols)
         self._frames_since_flush = 0
+
+    def _send(self, path: str, frames: list[int], stamps: list[float], columns) -> None:
+        nanos = np.round(np.asarray(stamps, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")  # set_time's rounding, in one pass
+        self.rec.send_columns(self._p(path), indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64)), rr.TimeColumn("time", duration=nanos)], columns=columns)
+
+    def _batched(self, item: LogItem, at: tuple[int, float]) -> bool:
+        """Hold a frame's item for the column batches when its kind has one; False: log it now."""
+        d, k = item.data, item.kind
+        if k == "scalar":
+            self._scalar(item.path, at[0], at[1], d["value"])  # a float already (FrameLog.scalar)
+        elif k == "image" and d.get("jpeg_quality") is not None and d["image"].dtype == np.uint8:
+            self._row("jpeg", item.path, at, self._encoder.submit(_jpeg, d["image"], d["jpeg_quality"]))
+        elif k == "mask":
+            self._row("mask", item.path, at, np.asarray(d["mask"]).astype(np.uint8))
+        elif k == "depth":
+            self._row("depth", item.path, at, _depth_mm(d["depth"]))
+        elif k == "transform":
+            self._row("transform", item.path, at, np.asarray(d["pose"], dtype=float))
+        else:
+            return False
+        return True
 
     def _log_trajectories(self) -> None:
         if len(self._est) >= 2:
@@ -302,8 +394,7 @@ class Recorder:
         """Log a frame's items; given the frame's ``(index, timestamp)``, its scalars join the
         column batches of the per-frame metrics instead of a ``log`` call each."""
         for item in flog.items:
-            if at is not None and item.kind == "scalar" and not item.static:
-                self._scalar(item.path, at[0], at[1], item.data["value"])  # a float already (FrameLog.scalar)
+            if at is not None and not item.static and self._batched(item, at):
                 continue
             try:
                 self.rec.log(self._p(item.path), _archetype(item), static=item.static)
@@ -321,8 +412,7 @@ def _archetype(item: LogItem) -> Any:
             return rr.EncodedImage(contents=_jpeg(img, d["jpeg_quality"]), media_type="image/jpeg")
         return rr.Image(img)
     if k == "depth":
-        mm = np.clip(np.nan_to_num(d["depth"]) * 1000.0, 0, 65535).astype(np.uint16)
-        return rr.DepthImage(mm, meter=1000.0)
+        return rr.DepthImage(_depth_mm(d["depth"]), meter=1000.0)
     if k == "mask":
         return rr.SegmentationImage(np.asarray(d["mask"], np.uint8))
     if k == "segmentation":
@@ -358,4 +448,36 @@ def read_entities(path: str | Path) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
     for col in schema.component_columns():
         out.setdefault(col.entity_path.lstrip("/"), []).append(col.component)
+    return out
+
+
+def read_images(path: str | Path, entity: str) -> dict[int, np.ndarray]:
+    """The images logged at ``entity`` of a ``.rrd`` file, by ``frame``: a segmentation or depth
+    image as its array (depth in the logged units, millimetres), an encoded image decoded to RGB."""
+    from rerun.chunk import RrdReader
+
+    entity = "/" + entity.strip("/")
+    dtypes = {c.value: np.dtype({"U": "uint", "I": "int", "F": "float"}[c.name[0]] + c.name[1:]) for c in rr.encodings.ChannelDatatype}
+    out: dict[int, np.ndarray] = {}
+    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+        if chunk.is_static or str(chunk.entity_path) != entity:
+            continue
+        rb = chunk.to_record_batch()
+        names = rb.schema.names
+        if "frame" not in names:
+            continue
+        frames = rb.column("frame").to_pylist()
+        if "EncodedImage:blob" in names:
+            for fr, blob in zip(frames, rb.column("EncodedImage:blob").to_pylist()):
+                if blob:
+                    bgr = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_COLOR)
+                    out[fr] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            continue
+        kind = next((n.split(":")[0] for n in names if n.endswith(":buffer")), None)
+        if kind is None:
+            continue
+        for fr, buf, fmt in zip(frames, rb.column(f"{kind}:buffer").to_pylist(), rb.column(f"{kind}:format").to_pylist()):
+            if buf:
+                f = fmt[0]
+                out[fr] = np.frombuffer(bytes(buf[0]), dtypes[f["channel_datatype"]]).reshape(f["height"], f["width"])
     return out

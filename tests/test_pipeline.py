@@ -74,6 +74,43 @@ def test_results_contract_and_recording(tmp_path):
     assert np.all(px.values > 0)
 
 
+def test_recorded_images_sit_at_their_frames(tmp_path):
+    """Images, masks, depth and poses go to the recording in column batches (3 frames here, so
+    two full batches and a last partial one): each reads back at its own frame with its content."""
+    import cv2
+
+    from semslam.pipeline import Pipeline
+    from semslam.recording import Recorder, read_images
+
+    cfg = _cfg(tmp_path, source_options={"frames": 7}, recording={"batch_frames": 3, "depth_every": 2, "depth_scale": 1.0})
+    pipe = Pipeline(cfg)
+    pipe.observers.append(Recorder(pipe.out_dir / "recording.rrd"))
+    pipe.run()
+    rrd = pipe.out_dir / "recording.rrd"
+    stamps = [ln.split()[0] for ln in (pipe.out_dir / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
+    fused = read_images(rrd, "world/camera/image/dynamic/fused")
+    assert sorted(fused) == list(range(7))
+    for i, stamp in enumerate(stamps):
+        saved = cv2.imread(str(pipe.out_dir / "masks" / f"{stamp}.png"), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(fused[i], (saved > 0).astype(np.uint8)), i
+    # masks differ from frame to frame, so a row at the wrong frame would show
+    assert any(not np.array_equal(fused[i], fused[i + 1]) for i in range(6))
+    rgb = read_images(rrd, "world/camera/image/rgb")
+    depth = read_images(rrd, "world/camera/depth/image")
+    assert sorted(rgb) == list(range(7)) and sorted(depth) == [0, 2, 4, 6]
+    for i in range(7):
+        f = pipe.source.frame(i)
+        assert np.abs(rgb[i].astype(int) - f.rgb).mean() < 6, i  # JPEG at quality 80
+        if i in depth:
+            want = np.clip(np.nan_to_num(f.depth) * 1000.0, 0, 65535).astype(np.uint16)
+            assert np.array_equal(depth[i], want), i
+    from semslam.plots import read_recording_positions
+
+    _, xyz = read_recording_positions(rrd, "world/camera")
+    est = np.array([p.pose[:3, 3] for p in pipe.run_ctx.trajectory])
+    assert np.allclose(xyz, est, atol=1e-6)
+
+
 def test_rerun_cli_verifies_the_recording(tmp_path):
     s = runner.run(_cfg(tmp_path, source_options={"frames": 3}))
     rerun = [sys.executable, "-m", "rerun"]
