@@ -41,11 +41,8 @@ class PointMapWriter:
         ctx.metrics["map_points"] = float(len(self.map))
 
     def _log(self, log, cap: int) -> None:
-        pts, cols = self.map.points(), self.map.colors()
-        if len(pts) > cap:
-            sel = np.random.default_rng(0).choice(len(pts), cap, replace=False)
-            pts, cols = pts[sel], cols[sel]
-        log.points3d("world/map", pts.astype(np.float32), colors=cols, radii=self.cfg.voxel_size / 2)
+        rows = self.map.sample(cap)  # only the logged voxels' means are computed
+        log.points3d("world/map", self.map.points(rows=rows).astype(np.float32), colors=self.map.colors(rows=rows), radii=self.cfg.voxel_size / 2)
 
     @hookimpl
     def semslam_run_start(self, run):

@@ -107,10 +107,6 @@ def class_colors(class_ids: np.ndarray, rgb: np.ndarray | None = None) -> np.nda
     return cols
 
 
-def _cap(n: int, cap: int) -> np.ndarray | None:
-    return None if n <= cap else np.sort(np.random.default_rng(0).choice(n, cap, replace=False))
-
-
 # -- semantic point map ---------------------------------------------------------------------
 
 
@@ -157,10 +153,8 @@ class SemanticMapWriter:
 
     def _log(self, flog, cap: int) -> None:
         n = self.cfg.min_observations
-        pts, ids = self.map.points(n), self.map.class_ids(n)
-        sel = _cap(len(pts), cap)
-        if sel is not None:
-            pts, ids = pts[sel], ids[sel]
+        rows = self.map.sample(cap, n)
+        pts, ids = self.map.points(n, rows), self.map.class_ids(n, rows)
         flog.points3d("world/semantic_map", pts.astype(np.float32), colors=_CLASS_LUT[np.clip(ids, 0, len(_CLASS_LUT) - 1)], radii=self.cfg.voxel_size / 2, class_ids=ids.astype(np.uint16))
 
     @hookimpl

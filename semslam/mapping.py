@@ -219,17 +219,31 @@ class VoxelMap:
     def _sel(self, min_count: int) -> np.ndarray:
         return self._acc[: self._n, 6] >= min_count  # the count column itself, no integer copy
 
-    def points(self, min_count: int = 1) -> np.ndarray:
-        a = self._acc[: self._n][self._sel(min_count)]
+    def sample(self, cap: int, min_count: int = 1, seed: int = 0) -> np.ndarray | None:
+        """A random subset of at most ``cap`` of the voxels seen ``min_count`` times or more, as
+        sorted rows for ``points`` / ``colors`` / ``class_ids`` (``rows=``); None when all fit.
+        The same voxels as drawing ``cap`` of ``points(min_count)`` with the same seed, without
+        computing every voxel's mean first."""
+        idx = np.arange(self._n) if min_count <= 1 else np.flatnonzero(self._sel(min_count))  # every row has count >= 1
+        if len(idx) <= cap:
+            return None
+        return idx[np.sort(np.random.default_rng(seed).choice(len(idx), cap, replace=False))]
+
+    def _rows(self, min_count: int, rows: np.ndarray | None, buf: np.ndarray) -> np.ndarray:
+        return buf[rows] if rows is not None else buf[: self._n][self._sel(min_count)]
+
+    def points(self, min_count: int = 1, rows: np.ndarray | None = None) -> np.ndarray:
+        """Mean position per voxel (seen ``min_count`` times or more, or the given ``rows``)."""
+        a = self._rows(min_count, rows, self._acc)
         return a[:, :3] / a[:, 6:7]
 
-    def colors(self, min_count: int = 1) -> np.ndarray:
-        a = self._acc[: self._n][self._sel(min_count)]
+    def colors(self, min_count: int = 1, rows: np.ndarray | None = None) -> np.ndarray:
+        a = self._rows(min_count, rows, self._acc)
         return np.clip(a[:, 3:6] / a[:, 6:7], 0, 255).astype(np.uint8)
 
-    def class_ids(self, min_count: int = 1) -> np.ndarray:
+    def class_ids(self, min_count: int = 1, rows: np.ndarray | None = None) -> np.ndarray:
         """Majority class per voxel; 0 (void) where no vote was cast."""
-        v = self._votes[: self._n][self._sel(min_count)]
+        v = self._rows(min_count, rows, self._votes)
         ids = v.argmax(axis=1).astype(np.int32)
         ids[v.max(axis=1) == 0] = 0
         return ids

@@ -171,3 +171,13 @@ def test_voxel_map_matches_its_numpy_definition():
     assert np.all(votes[np.arange(len(keys)), ids] == votes.max(axis=1))  # a majority class (ties: any of them)
     keep = vm.count >= 3
     assert len(vm.points(3)) == keep.sum()
+    # a random subset for logging: the same voxels as drawing from the full arrays, computed for those rows only
+    for min_count in (1, 3):
+        full_p, full_c, full_i = vm.points(min_count), vm.colors(min_count), vm.class_ids(min_count)
+        rows = vm.sample(500, min_count, seed=4)
+        pick = np.sort(np.random.default_rng(4).choice(len(full_p), 500, replace=False))
+        assert len(rows) == 500 and np.all(np.diff(rows) > 0)
+        np.testing.assert_array_equal(vm.points(rows=rows), full_p[pick])
+        np.testing.assert_array_equal(vm.colors(rows=rows), full_c[pick])
+        np.testing.assert_array_equal(vm.class_ids(rows=rows), full_i[pick])
+    assert vm.sample(len(vm)) is None and vm.sample(int(keep.sum()), 3) is None
