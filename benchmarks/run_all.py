@@ -354,15 +354,27 @@ def _timed_frames(r: dict) -> int:
     return r["frames"] - r.get("warmup_frames", 0)
 
 
-def overheads(rows: list[dict]) -> list[str]:
+def _overhead(r: dict, b: dict) -> tuple[float, float]:
+    """(CPU, wall) per frame of run ``r`` over run ``b``, minus one."""
+    return r["cpu_ms_per_frame"] / b["cpu_ms_per_frame"] - 1, (r["wall_s"] / _timed_frames(r)) / (b["wall_s"] / _timed_frames(b)) - 1
+
+
+def overheads(rows: list[dict], rounds: dict[tuple[str, str], list[dict]] | None = None) -> list[str]:
+    """Recording overhead of each ``+rec`` configuration against the same one without: of the
+    median runs, and (given the rounds) the median of the rounds' paired ratios."""
     out = []
     by = {(r["data"], r["config"]): r for r in rows}
     for (data, name), r in by.items():
         if name.endswith("+rec") and (data, name[: -len("+rec")]) in by:
-            b = by[(data, name[: -len("+rec")])]
-            cpu = r["cpu_ms_per_frame"] / b["cpu_ms_per_frame"] - 1
-            wall = (r["wall_s"] / _timed_frames(r)) / (b["wall_s"] / _timed_frames(b)) - 1
-            out.append(f"recording overhead, {name} on {data}: {100 * cpu:+.1f} % CPU, {100 * wall:+.1f} % wall (vs {b['config']})")
+            base = name[: -len("+rec")]
+            cpu, wall = _overhead(r, by[(data, base)])
+            line = f"recording overhead, {name} on {data}: {100 * cpu:+.1f} % CPU, {100 * wall:+.1f} % wall (vs {base})"
+            pairs = list(zip(rounds[(data, name)], rounds[(data, base)])) if rounds else []
+            if len(pairs) > 1:
+                ratios = [_overhead(x, y) for x, y in pairs]
+                cpus, walls = sorted(c for c, _ in ratios), sorted(w for _, w in ratios)
+                line += f"; paired by round, median {100 * cpus[len(cpus) // 2]:+.1f} % CPU, {100 * walls[len(walls) // 2]:+.1f} % wall (rounds: {', '.join(f'{100 * c:+.0f}/{100 * w:+.0f}' for c, w in ratios)})"
+            out.append(line)
     return out
 
 
@@ -376,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-dir", type=Path, default=None, help="keep the exported synthetic frames here (default: a temporary folder)")
     ap.add_argument("--no-7scenes", action="store_true", help="skip the shared 7-Scenes excerpt even when present")
     ap.add_argument("--json", type=Path, default=None, help="also write every figure to this JSON file")
-    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration; the table shows the median run by CPU per frame (run-to-run spread is several %%)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs per configuration, in rounds of every configuration once; the table shows the median run by CPU per frame, the overheads also the median of the rounds' paired ratios (run-to-run spread is several %%)")
     ap.add_argument("--warmup", type=int, default=5, help="first frames of each run left out of the per-frame figures (their wall time is the warm-up column)")
     ap.add_argument("--config", type=Path, default=None, help="YAML run config applied to every configuration (e.g. component options); the table's configurations override its detectors, odometry, writers and recording")
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -404,19 +416,25 @@ def main(argv: list[str] | None = None) -> int:
         datasets["7scenes"] = SEVEN_SCENES
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; {frames} frames per configuration", flush=True)
     rows = []
+    rounds: dict[tuple[str, str], list[dict]] = {}
     for data, folder in datasets.items():
+        # repeats run in rounds (every configuration once per round), so that the machine's
+        # drift over minutes falls on all configurations alike
+        for rep in range(max(1, a.repeat)):
+            for name in configs:
+                spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}"), "config_file": config_file}
+                rounds.setdefault((data, name), []).append(run_child(spec))
         for name in configs:
-            spec = {"config": name, "data": data, "source": str(folder), "frames": frames, "warmup": a.warmup, "out": str(root / f"{data}-{name}"), "config_file": config_file}
-            runs = sorted((run_child(spec) for _ in range(max(1, a.repeat))), key=lambda r: r["cpu_ms_per_frame"])
-            r = runs[len(runs) // 2]  # the median run by CPU per frame
-            r["repeats"] = [round(x["cpu_ms_per_frame"], 1) for x in runs]
+            runs = sorted(rounds[(data, name)], key=lambda r: r["cpu_ms_per_frame"])
+            r = dict(runs[len(runs) // 2])  # the median run by CPU per frame
+            r["repeats"] = [round(x["cpu_ms_per_frame"], 1) for x in rounds[(data, name)]]
             rows.append(r)
-            spread = f" (runs: {', '.join(map(str, r['repeats']))})" if len(runs) > 1 else ""
+            spread = f" (runs in order: {', '.join(map(str, r['repeats']))})" if len(runs) > 1 else ""
             print(f"  {data:10s} {name:30s} {r['fps']:5.1f} fps, {r['cpu_ms_per_frame']:6.1f} CPU ms/frame{spread}", flush=True)
     print()
     print(table(rows))
     print()
-    for line in overheads(rows):
+    for line in overheads(rows, rounds):
         print(line)
     longs = []
     for name in [c.strip() for c in a.long_configs.split(",") if c.strip()] if long_frames > 0 else []:
