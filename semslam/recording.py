@@ -25,8 +25,8 @@ Timelines: ``frame`` (sequence index) and ``time`` (sensor timestamp, seconds).
 The per-frame images, masks, depth, camera poses and scalars are held and sent as column
 batches (``send_columns``), one per entity every ``recording.batch_frames`` frames (30, about a
 second of a 30 Hz camera), and the RGB frames are JPEG-encoded on a worker thread while the
-next frames are processed: a ``log`` call per item and frame cost the run's own thread 5.6 ms
-of a 7-Scenes frame, the batches 2.7 ms. A live viewer sees these rows up to a batch late; a
+next frames are processed: a ``log`` call per item and frame cost the run's own thread 6.4 ms
+of a 7-Scenes frame, the batches 2.2 ms. A live viewer sees these rows up to a batch late; a
 run that stops, interrupted or failing, sends what it holds when it writes its outputs.
 """
 
