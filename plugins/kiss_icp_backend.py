@@ -119,6 +119,16 @@ synthetic seed 11 / 13       1.68 / 2.26   1.32 / 1.38   -      -
 
 2 is better than 1 on every row but the 640x480 loop (0.01 cm worse), where 3 and 4 lose
 more; it also halves the map updates (3.2 ms each in the deep synthetic rooms).
+
+Where depth alone leaves a direction unconstrained, no option helps. The default synthetic
+sequence opens on a wall and the floor, its people masked out: two planes, along whose
+intersection point-to-point ICP can slide. With ``oracle`` masks (``semslam run synthetic -n 60
+-d oracle -o kiss_icp``) the first five steps move the camera 2.5 cm each along it where it
+moves 0.7, and the 8 cm of error from those frames stays in the map (ATE 1.85 cm; Open3D's
+photometric term, which sees the wall's texture, 0.2 cm). The smallest eigenvalue of the
+static points' normal covariance (``sum(n n^T) / N``, normals of the 6 cm voxelised cloud)
+measures it: 0.028 at that sequence's first frame, its weakest direction the camera's x axis,
+against 0.26 by frame 30 and 0.25–0.28 on 7-Scenes.
 """
 
 from __future__ import annotations
