@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -189,6 +189,20 @@ def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(depth_m) * 1000.0, 0, 65535).astype(np.uint16)
 
 
+def _columns(kind: str, data: list[Any]):
+    """The column batch of one entity's held rows of ``kind``."""
+    if kind == "jpeg":
+        return rr.EncodedImage.columns(blob=data, media_type=["image/jpeg"] * len(data))
+    if kind == "mask":
+        return rr.SegmentationImage.columns(buffer=_blob_column(data), format=_formats(data))
+    if kind == "depth":
+        return rr.DepthImage.columns(buffer=_blob_column(data), format=_formats(data), meter=[1000.0] * len(data))
+    if kind == "transform":
+        Ts = np.asarray(data, dtype=float)
+        return rr.Transform3D.columns(translation=Ts[:, :3, 3], mat3x3=Ts[:, :3, :3])
+    raise ValueError(f"unknown row kind {kind!r}")
+
+
 class _Rows:
     """One entity's rows of a batched kind (``jpeg``, ``mask``, ``depth``, ``transform``) not sent yet."""
 
@@ -333,35 +347,46 @@ class Recorder:
     def _flush(self, wait: bool = False) -> None:
         """Send the rows held since the last flush: one column batch per entity (far cheaper
         than a ``log`` call per value and frame; images and masks go over as one buffer).
-        JPEG images still being encoded wait for the next flush unless ``wait``."""
+        JPEG images still being encoded wait for the next flush unless ``wait``. An entity
+        whose rows cannot be sent is left out with a warning, like a bad log item: the rest of
+        the recording, and the run, go on."""
         for path, (frames, stamps, values) in self._scalars.items():
             if frames:
-                self._send(path, frames, stamps, rr.Scalars.columns(scalars=values))
+                self._send_safely(path, frames, stamps, lambda: rr.Scalars.columns(scalars=values))
         self._scalars = {}
         rows_by_entity, self._rows = self._rows, {}
         for (kind, path), rows in rows_by_entity.items():
-            data = rows.data
+            frames, stamps, data = rows.frames, rows.stamps, rows.data
             if kind == "jpeg":
                 ready = len(data) if wait else next((i for i, d in enumerate(data) if isinstance(d, Future) and not d.done()), len(data))
                 if ready < len(data):  # keep the rest, in order, for the next flush
                     later = self._rows[(kind, path)] = _Rows()
-                    later.frames, later.stamps, later.data = rows.frames[ready:], rows.stamps[ready:], data[ready:]
-                    rows.frames, rows.stamps, data = rows.frames[:ready], rows.stamps[:ready], data[:ready]
+                    later.frames, later.stamps, later.data = frames[ready:], stamps[ready:], data[ready:]
+                    frames, stamps, data = frames[:ready], stamps[:ready], data[:ready]
+                frames, stamps, data = self._encoded(path, frames, stamps, data)
                 if not data:
                     continue
-                blobs = [d.result() if isinstance(d, Future) else d for d in data]
-                cols = rr.EncodedImage.columns(blob=blobs, media_type=["image/jpeg"] * len(blobs))
-            elif kind == "mask":
-                cols = rr.SegmentationImage.columns(buffer=_blob_column(data), format=_formats(data))
-            elif kind == "depth":
-                cols = rr.DepthImage.columns(buffer=_blob_column(data), format=_formats(data), meter=[1000.0] * len(data))
-            elif kind == "transform":
-                Ts = np.asarray(data, dtype=float)
-                cols = rr.Transform3D.columns(translation=Ts[:, :3, 3], mat3x3=Ts[:, :3, :3])
-            else:  # pragma: no cover - _row's callers name the kinds above
-                raise ValueError(f"unknown row kind {kind!r}")
-            self._send(path, rows.frames, rows.stamps, cols)
+            self._send_safely(path, frames, stamps, lambda kind=kind, data=data: _columns(kind, data))
         self._frames_since_flush = 0
+
+    def _encoded(self, path: str, frames: list[int], stamps: list[float], data: list[Any]) -> tuple[list[int], list[float], list[bytes]]:
+        """The JPEG rows whose encoding succeeded (a failed one is left out with a warning)."""
+        keep = ([], [], [])
+        for fr, st, d in zip(frames, stamps, data):
+            try:
+                blob = d.result() if isinstance(d, Future) else d
+            except Exception as e:  # noqa: BLE001 - one bad image must not lose the batch
+                log.warning("cannot encode %s at frame %d: %s", path, fr, e)
+                continue
+            for col, v in zip(keep, (fr, st, blob)):
+                col.append(v)
+        return keep
+
+    def _send_safely(self, path: str, frames: list[int], stamps: list[float], columns: Callable[[], Any]) -> None:
+        try:
+            self._send(path, frames, stamps, columns())
+        except Exception as e:  # noqa: BLE001 - a bad batch must not end the run or lose the others
+            log.warning("cannot log %s for frames %d-%d: %s", path, frames[0], frames[-1], e)
 
     def _send(self, path: str, frames: list[int], stamps: list[float], columns) -> None:
         nanos = np.round(np.asarray(stamps, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")  # set_time's rounding, in one pass

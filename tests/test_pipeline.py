@@ -111,6 +111,27 @@ def test_recorded_images_sit_at_their_frames(tmp_path):
     assert np.allclose(xyz, est, atol=1e-6)
 
 
+def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog):
+    from semslam.pipeline import Pipeline
+    from semslam.recording import Recorder, read_images
+
+    class Logger:
+        @hookimpl
+        def semslam_update_map(self, frame, pose, static_mask, ctx):
+            img = np.zeros((0, 0, 3), np.uint8) if frame.index == 2 else frame.rgb  # JPEG encoding fails on an empty image
+            ctx.log.image("detectors/logger/image", img)
+
+    cfg = _cfg(tmp_path, source_options={"frames": 5}, recording={"batch_frames": 4, "intermediates_every": 1})
+    pipe = Pipeline(cfg, observers=[Logger()])
+    pipe.observers.append(Recorder(pipe.out_dir / "recording.rrd"))
+    with caplog.at_level("WARNING", logger="semslam.recording"):
+        s = pipe.run()
+    assert s.metrics["frames"] == 5
+    assert sorted(read_images(pipe.out_dir / "recording.rrd", "detectors/logger/image")) == [0, 1, 3, 4]
+    assert sorted(read_images(pipe.out_dir / "recording.rrd", "world/camera/image/rgb")) == list(range(5))
+    assert any("detectors/logger/image at frame 2" in r.getMessage() for r in caplog.records)
+
+
 def test_rerun_cli_verifies_the_recording(tmp_path):
     s = runner.run(_cfg(tmp_path, source_options={"frames": 3}))
     rerun = [sys.executable, "-m", "rerun"]
