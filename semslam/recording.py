@@ -476,9 +476,25 @@ def read_entities(path: str | Path) -> dict[str, list[str]]:
     return out
 
 
+def _first_blobs(col: pa.Array) -> list[np.ndarray | None]:
+    """Each row's first blob of a ``list<list<uint8>>`` component column, as a uint8 view
+    (None where the row holds none), without converting the bytes to Python objects."""
+    row_off = col.offsets.to_numpy()
+    blobs = col.values
+    blob_off = blobs.offsets.to_numpy()
+    flat = blobs.values.to_numpy(zero_copy_only=False)
+    null = col.is_null().to_numpy(zero_copy_only=False)
+    out: list[np.ndarray | None] = []
+    for i in range(len(col)):
+        j = row_off[i]
+        out.append(None if null[i] or row_off[i + 1] == j else flat[blob_off[j] : blob_off[j + 1]])
+    return out
+
+
 def read_images(path: str | Path, entity: str) -> dict[int, np.ndarray]:
-    """The images logged at ``entity`` of a ``.rrd`` file, by ``frame``: a segmentation or depth
-    image as its array (depth in the logged units, millimetres), an encoded image decoded to RGB."""
+    """The images logged at ``entity`` of a ``.rrd`` file, by ``frame``: a segmentation, depth or
+    raw image as its array (depth in the logged units, millimetres; H x W x C for several
+    channels), an encoded image decoded to RGB."""
     from rerun.chunk import RrdReader
 
     entity = "/" + entity.strip("/")
@@ -493,16 +509,17 @@ def read_images(path: str | Path, entity: str) -> dict[int, np.ndarray]:
             continue
         frames = rb.column("frame").to_pylist()
         if "EncodedImage:blob" in names:
-            for fr, blob in zip(frames, rb.column("EncodedImage:blob").to_pylist()):
-                if blob:
-                    bgr = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_COLOR)
-                    out[fr] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            for fr, blob in zip(frames, _first_blobs(rb.column("EncodedImage:blob"))):
+                if blob is not None:
+                    out[fr] = cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
             continue
         kind = next((n.split(":")[0] for n in names if n.endswith(":buffer")), None)
         if kind is None:
             continue
-        for fr, buf, fmt in zip(frames, rb.column(f"{kind}:buffer").to_pylist(), rb.column(f"{kind}:format").to_pylist()):
-            if buf:
+        for fr, buf, fmt in zip(frames, _first_blobs(rb.column(f"{kind}:buffer")), rb.column(f"{kind}:format").to_pylist()):
+            if buf is not None and fmt:
                 f = fmt[0]
-                out[fr] = np.frombuffer(bytes(buf[0]), dtypes[f["channel_datatype"]]).reshape(f["height"], f["width"])
+                px = buf.view(dtypes[f["channel_datatype"]])
+                channels = px.size // (f["height"] * f["width"])
+                out[fr] = px.reshape(f["height"], f["width"], *([channels] if channels > 1 else [])).copy()
     return out

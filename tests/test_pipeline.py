@@ -120,6 +120,7 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
         def semslam_update_map(self, frame, pose, static_mask, ctx):
             img = np.zeros((0, 0, 3), np.uint8) if frame.index == 2 else frame.rgb  # JPEG encoding fails on an empty image
             ctx.log.image("detectors/logger/image", img)
+            ctx.log.image("detectors/logger/raw", frame.rgb, jpeg_quality=None)  # an rr.Image, logged as it comes
 
     cfg = _cfg(tmp_path, source_options={"frames": 5}, recording={"batch_frames": 4, "intermediates_every": 1})
     pipe = Pipeline(cfg, observers=[Logger()])
@@ -130,6 +131,8 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
     assert sorted(read_images(pipe.out_dir / "recording.rrd", "detectors/logger/image")) == [0, 1, 3, 4]
     assert sorted(read_images(pipe.out_dir / "recording.rrd", "world/camera/image/rgb")) == list(range(5))
     assert any("detectors/logger/image at frame 2" in r.getMessage() for r in caplog.records)
+    raw = read_images(pipe.out_dir / "recording.rrd", "detectors/logger/raw")
+    assert sorted(raw) == list(range(5)) and np.array_equal(raw[3], pipe.source.frame(3).rgb)
 
 
 def test_rerun_cli_verifies_the_recording(tmp_path):
