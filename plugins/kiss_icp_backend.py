@@ -124,11 +124,16 @@ Where depth alone leaves a direction unconstrained, no option helps. The default
 sequence opens on a wall and the floor, its people masked out: two planes, along whose
 intersection point-to-point ICP can slide. With ``oracle`` masks (``semslam run synthetic -n 60
 -d oracle -o kiss_icp``) the first five steps move the camera 2.5 cm each along it where it
-moves 0.7, and the 8 cm of error from those frames stays in the map (ATE 1.85 cm; Open3D's
+moves 0.7: 8 cm of error (APE) by frame 5 (ATE over the 60 frames 1.85 cm; Open3D's
 photometric term, which sees the wall's texture, 0.2 cm). The smallest eigenvalue of the
 static points' normal covariance (``sum(n n^T) / N``, normals of the 6 cm voxelised cloud)
 measures it: 0.028 at that sequence's first frame, its weakest direction the camera's x axis,
-against 0.26 by frame 30 and 0.25–0.28 on 7-Scenes.
+against 0.26 by frame 30 and 0.25–0.28 on 7-Scenes. Taking such frames' steps from Open3D's
+RGB-D odometry instead (an experiment, not kept: tiles' plane normals, area-weighted, below
+0.06 / 0.12 / 0.2, which flagged 5 / 11 / 26 of the 60 frames) held the APE near 1 cm to frame
+20, but the ATE only went 1.85 → 1.76 / 1.53 / 2.21 cm: from frame 20 on, with the eigenvalue
+at 0.18–0.27 as on 7-Scenes, the APE still grows by about 5 cm, so the opening frames are only
+part of the gap in these deep (4–8 m) rooms.
 """
 
 from __future__ import annotations
