@@ -24,7 +24,7 @@ Timelines: ``frame`` (sequence index) and ``time`` (sensor timestamp, seconds).
 
 The per-frame images, masks, depth, camera poses and scalars are held and sent as column
 batches (``send_columns``), one per entity every ``recording.batch_frames`` frames (30, about a
-second of a 30 Hz camera), and the RGB frames are JPEG-encoded on a worker thread while the
+second of a 30 Hz camera; sooner once they hold ``MAX_HELD_BYTES``), and the RGB frames are JPEG-encoded on a worker thread while the
 next frames are processed: a ``log`` call per item and frame cost the run's own thread 6.4 ms
 of a 7-Scenes frame, the batches 2.2 ms. A live viewer sees these rows up to a batch late; a
 run that stops, interrupted or failing, sends what it holds when it writes its outputs.
@@ -171,6 +171,11 @@ def _batcher_config() -> rr.ChunkBatcherConfig:
     return rr.ChunkBatcherConfig(flush_tick=tick, flush_num_bytes=size)
 
 
+#: a batch is sent early once its masks and depth images hold this many bytes (30 frames of a
+#: 640x480 run with one detector hold about 20 MB)
+MAX_HELD_BYTES = 64 << 20
+
+
 def _blob_column(arrays: list[np.ndarray]) -> pa.Array:
     """Image buffers as one Arrow column, one row per array, over a single concatenated copy
     (rerun's own conversion copies each buffer twice more)."""
@@ -242,6 +247,7 @@ class Recorder:
         self._scalars: dict[str, tuple[list[int], list[float], list[float]]] = {}  # path -> frames, stamps, values not sent yet
         self._rows: dict[tuple[str, str], _Rows] = {}  # (kind, path) -> images, masks, depth, transforms not sent yet
         self._frames_since_flush = 0
+        self._held_bytes = 0  # image and mask bytes in self._rows
         self._encoder: ThreadPoolExecutor | None = None
 
     def _p(self, path: str) -> str:
@@ -305,7 +311,7 @@ class Recorder:
             self._scalar(f"timings/{k}_ms", f.index, f.timestamp, v)
         self.log_items(ctx.log, at=at)
         self._frames_since_flush += 1
-        if self._frames_since_flush >= cfg.batch_frames:
+        if self._frames_since_flush >= cfg.batch_frames or self._held_bytes >= MAX_HELD_BYTES:
             self._flush()
 
     @hookimpl(trylast=True)
@@ -343,6 +349,7 @@ class Recorder:
         rows.frames.append(at[0])
         rows.stamps.append(at[1])
         rows.data.append(data)
+        self._held_bytes += getattr(data, "nbytes", 0)
 
     def _flush(self, wait: bool = False) -> None:
         """Send the rows held since the last flush: one column batch per entity (far cheaper
@@ -355,6 +362,7 @@ class Recorder:
                 self._send_safely(path, frames, stamps, lambda: rr.Scalars.columns(scalars=values))
         self._scalars = {}
         rows_by_entity, self._rows = self._rows, {}
+        self._held_bytes = 0
         for (kind, path), rows in rows_by_entity.items():
             frames, stamps, data = rows.frames, rows.stamps, rows.data
             if kind == "jpeg":

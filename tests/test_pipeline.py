@@ -111,6 +111,26 @@ def test_recorded_images_sit_at_their_frames(tmp_path):
     assert np.allclose(xyz, est, atol=1e-6)
 
 
+def test_a_batch_goes_early_when_its_images_fill_the_byte_limit(tmp_path, monkeypatch):
+    from rerun.chunk import RrdReader
+
+    import semslam.recording as recording
+    from semslam.pipeline import Pipeline
+
+    def mask_chunks(limit, out):
+        monkeypatch.setattr(recording, "MAX_HELD_BYTES", limit)
+        pipe = Pipeline(_cfg(tmp_path / out, source_options={"frames": 6}, recording={"batch_frames": 100}))
+        pipe.observers.append(recording.Recorder(pipe.out_dir / "recording.rrd"))
+        pipe.run()
+        chunks = [c for c in RrdReader(str(pipe.out_dir / "recording.rrd")).store().stream().to_chunks() if str(c.entity_path) == "/world/camera/image/dynamic/fused" and not c.is_static]
+        assert sorted(recording.read_images(pipe.out_dir / "recording.rrd", "world/camera/image/dynamic/fused")) == list(range(6))
+        return len(chunks)
+
+    assert mask_chunks(64 << 20, "a") == 1  # six frames, one batch at the end
+    one_frame = 3 * 160 * 120  # a frame's three masks at 160x120
+    assert mask_chunks(2 * one_frame, "b") == 3  # a batch every two frames
+
+
 def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog):
     from semslam.pipeline import Pipeline
     from semslam.recording import Recorder, read_images
