@@ -62,6 +62,7 @@ class FusionOptions(_Model):
 class RecordingOptions(_Model):
     enabled: bool = True  # write recording.rrd
     jpeg_quality: int = Field(80, ge=10, le=100)  # RGB compression
+    source_jpeg: bool = True  # log a source's own JPEG colour bytes (compressed bag topics) as they are instead of encoding the decoded image again
     log_depth: bool = True
     depth_every: int = Field(3, ge=1)  # log depth every n frames
     depth_scale: float = Field(0.5, gt=0, le=1)  # log depth resampled by this factor (its own pinhole: world/camera/depth)

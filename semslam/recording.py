@@ -219,6 +219,30 @@ class _Rows:
         self.data: list[Any] = []
 
 
+def jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header (SOF marker), or None when there is none."""
+    i = 2
+    while i + 9 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
+            i += 2
+            continue
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # a start of frame
+            return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(data[i + 5 : i + 7], "big")
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+    return None
+
+
+def _source_jpeg(frame) -> bytes | None:
+    """The source's own JPEG of the frame's colour (``extras["rgb_jpeg"]``) when it is of the
+    colour image's size (a wrapper that resized the frame and kept its extras gets a new one)."""
+    data = frame.extras.get("rgb_jpeg")
+    if not isinstance(data, bytes):
+        return None
+    size = jpeg_size(data)
+    return data if size == (frame.rgb.shape[1], frame.rgb.shape[0]) else None
+
+
 def _jpeg(img: np.ndarray, quality: int) -> bytes:
     if img.ndim == 3 and img.shape[2] == 3:
         bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)  # a contiguous copy: encodes twice as fast as a reversed view
@@ -286,7 +310,8 @@ class Recorder:
         rec.set_time("time", duration=at[1])
         T = result.pose.pose
         self._row("transform", "world/camera", at, T)
-        self._row("jpeg", "world/camera/image/rgb", at, self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality))
+        src_jpeg = _source_jpeg(f) if cfg.source_jpeg else None
+        self._row("jpeg", "world/camera/image/rgb", at, src_jpeg if src_jpeg is not None else self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality))
         if cfg.log_depth and f.index % cfg.depth_every == 0:
             d = f.depth
             if self._depth_size == (d.shape[1] // 2, d.shape[0] // 2) and d.shape[1] % 2 == d.shape[0] % 2 == 0:

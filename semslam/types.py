@@ -95,7 +95,7 @@ class Frame:
     gt_labels: np.ndarray | None = _DeferredField()  # H x W uint16 semantic class ids
     gt_instances: np.ndarray | None = _DeferredField()  # H x W int32 instance ids (0 = none)
     rgb_name: str | None = None  # the timestamp string as written in rgb.txt
-    extras: dict[str, Any] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)  # source-specific; "rgb_jpeg": the colour image's JPEG bytes as read (compressed bag topics)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -83,6 +83,43 @@ def test_semslam_run_on_a_bag(tmp_path, bags):
     assert s.metrics["ate_rmse_m"] < 0.02
 
 
+def test_a_jpeg_bag_is_recorded_with_its_own_jpeg_bytes(tmp_path, tum5):
+    """A bag's JPEG colour goes into the recording as it is (no second encoding): decoded from
+    the recording, every frame equals the colour the run read from the bag."""
+    from semslam.recording import read_images
+
+    bag = write_bag(tum5, tmp_path / "jpeg.bag", color="jpeg")
+    src = _open(bag)
+    want = [src.frame(i).rgb for i in range(N)]
+    assert all(src.frame(i).extras["rgb_jpeg"][:2] == b"\xff\xd8" for i in range(N))
+    src.close()
+    for reuse in (True, False):
+        out = tmp_path / f"run-{reuse}"
+        runner.run(build_config(source=str(bag), detectors=["none"], odometry="ground_truth", writers=[], out=out, recording={"source_jpeg": reuse}))
+        got = read_images(out / "recording.rrd", "world/camera/image/rgb")
+        assert sorted(got) == list(range(N))
+        same = [np.array_equal(got[i], want[i]) for i in range(N)]
+        assert all(same) if reuse else not any(same)  # encoded again at quality 80, the pixels change
+
+
+def test_source_jpeg_is_used_only_at_the_colour_image_size():
+    import cv2
+
+    from semslam.recording import _source_jpeg, jpeg_size
+    from semslam.types import Frame, Intrinsics
+
+    img = np.random.default_rng(1).integers(0, 255, (37, 91, 3)).astype(np.uint8)
+    for params in ([cv2.IMWRITE_JPEG_QUALITY, 80], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]):
+        assert jpeg_size(cv2.imencode(".jpg", img, params)[1].tobytes()) == (91, 37)
+    assert jpeg_size(b"\xff\xd8\xff\xd9") is None and jpeg_size(b"not a jpeg") is None
+    data = cv2.imencode(".jpg", img)[1].tobytes()
+    k = Intrinsics(fx=50.0, fy=50.0, cx=45.0, cy=18.0, width=91, height=37)
+    f = Frame(0, 0.0, img, np.zeros((37, 91), np.float32), k, extras={"rgb_jpeg": data})
+    assert _source_jpeg(f) is data
+    small = Frame(0, 0.0, img[::2, ::2].copy(), np.zeros((19, 46), np.float32), k.scaled(46, 19), extras={"rgb_jpeg": data})  # resized, extras kept
+    assert _source_jpeg(small) is None
+
+
 def test_source_options_and_wrong_topics(bags):
     seq = RosbagSequence(bags["ros1"], SourceOptions(start=1, stride=2))
     assert len(seq) == 2

@@ -374,7 +374,12 @@ class RosbagSequence:
 
             gt = interpolate_pose(self.gt_stamps, self.gt_poses, r.stamp, self.tol)
             gt = None if gt is None else np.array(gt)
-        return Frame(i, r.stamp, rgb, depth, intr, gt_pose=gt, rgb_name=f"{r.stamp:.6f}", extras={"bag_time_ns": r.log_ns})
+        extras: dict = {"bag_time_ns": r.log_ns}
+        if hasattr(rgb_msg, "format"):
+            data = np.asarray(rgb_msg.data, dtype=np.uint8)
+            if data[:3].tobytes() == b"\xff\xd8\xff":  # a JPEG: the recorder can log these bytes as they are
+                extras["rgb_jpeg"] = data.tobytes()
+        return Frame(i, r.stamp, rgb, depth, intr, gt_pose=gt, rgb_name=f"{r.stamp:.6f}", extras=extras)
 
     def frame(self, i: int) -> Frame:
         """Frame ``i``. Consecutive calls (``frame(0)``, ``frame(1)``...) continue one streaming
