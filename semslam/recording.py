@@ -10,7 +10,7 @@ Entity paths (all runs):
 ``world/camera/depth/image``           DepthImage (uint16 millimetres, meter=1000)
 ``world/camera/image/dynamic/<det>``   SegmentationImage per detector (1 = dynamic)
 ``world/camera/image/dynamic/fused``   SegmentationImage, the fused mask
-``world/camera/image/instances``       instance segmentation (segmenters)
+``world/camera/image/instances``       instance segmentation (segmenters), with its frame's AnnotationContext
 ``world/trajectory/estimated``         LineStrips3D of the estimated trajectory
 ``world/trajectory/ground_truth``      LineStrips3D of the ground truth
 ``world/ground_truth_camera``          Transform3D, the ground-truth pose (when known)
@@ -294,7 +294,6 @@ class Recorder:
         self._depth_size = (kd.width, kd.height)
         rec.log(self._p("world/camera/depth"), rr.Pinhole(image_from_camera=kd.K, resolution=[kd.width, kd.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.2), static=True)
         rec.log(self._p("world/camera/image/dynamic"), MASK_CONTEXT, static=True)
-        rec.log(self._p("world/camera/image/instances"), CLASS_CONTEXT, static=True)
         rec.log(self._p("world/map"), CLASS_CONTEXT, static=True)
         rec.log(self._p("world/semantic_map"), CLASS_CONTEXT, static=True)
         rec.log(self._p("world/ground_truth_camera"), rr.Points3D([[0, 0, 0]], radii=0.03, colors=[(40, 200, 40)]), static=True)
@@ -434,6 +433,13 @@ class Recorder:
             self._row("jpeg", item.path, at, self._encoder.submit(_jpeg, d["image"], d["jpeg_quality"]))
         elif k == "mask":
             self._row("mask", item.path, at, np.asarray(d["mask"]).astype(np.uint8))
+        elif k == "segmentation":  # instance / class ids: a segmentation image like a mask, its dtype kept
+            self._row("mask", item.path, at, np.array(d["ids"], copy=True))
+            if d.get("classes"):  # what this frame's ids stand for (instance ids differ from frame to frame)
+                try:
+                    self.rec.log(self._p(item.path), _annotations(d["classes"]))
+                except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
+                    log.warning("cannot log the classes of %s: %s", item.path, e)
         elif k == "depth":
             self._row("depth", item.path, at, _depth_mm(d["depth"]))
         elif k == "transform":
@@ -456,9 +462,18 @@ class Recorder:
                 continue
             try:
                 self.rec.log(self._p(item.path), _archetype(item), static=item.static)
+                if item.kind == "segmentation" and item.data.get("classes"):
+                    self.rec.log(self._p(item.path), _annotations(item.data["classes"]), static=item.static)
             except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
                 log.warning("cannot log %s %s: %s", item.kind, item.path, e)
         flog.items.clear()
+
+
+def _annotations(classes: dict[int, tuple[str, tuple[int, int, int]]]) -> rr.AnnotationContext:
+    """An annotation context naming and colouring a segmentation's ids (``{id: (name, rgb)}``);
+    id 0, no instance, stays transparent."""
+    entries = [(int(i), str(name), (*(int(c) for c in color[:3]), 255)) for i, (name, color) in classes.items() if int(i) != 0]
+    return rr.AnnotationContext([(0, "none", (0, 0, 0, 0)), *entries])
 
 
 def _archetype(item: LogItem) -> Any:

@@ -141,6 +141,9 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
             img = np.zeros((0, 0, 3), np.uint8) if frame.index == 2 else frame.rgb  # JPEG encoding fails on an empty image
             ctx.log.image("detectors/logger/image", img)
             ctx.log.image("detectors/logger/raw", frame.rgb, jpeg_quality=None)  # an rr.Image, logged as it comes
+            ids = np.full(frame.shape, frame.index * 1000 + 7, np.uint16)  # ids beyond 255 need 16 bits
+            ids[: frame.index + 1] = 0
+            ctx.log.segmentation("world/camera/image/instances", ids, {frame.index * 1000 + 7: (f"person {frame.index}", (200, 30, 30))})
 
     cfg = _cfg(tmp_path, source_options={"frames": 5}, recording={"batch_frames": 4, "intermediates_every": 1})
     pipe = Pipeline(cfg, observers=[Logger()])
@@ -153,6 +156,21 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
     assert any("detectors/logger/image at frame 2" in r.getMessage() for r in caplog.records)
     raw = read_images(pipe.out_dir / "recording.rrd", "detectors/logger/raw")
     assert sorted(raw) == list(range(5)) and np.array_equal(raw[3], pipe.source.frame(3).rgb)
+    ids = read_images(pipe.out_dir / "recording.rrd", "world/camera/image/instances")
+    assert sorted(ids) == list(range(5))
+    for i, got in ids.items():
+        assert got.dtype == np.uint16 and (got[: i + 1] == 0).all() and (got[i + 1 :] == i * 1000 + 7).all()
+    # each frame's ids are named by that frame's annotation context (instance ids change from frame to frame)
+    from rerun.chunk import RrdReader
+
+    named = {}
+    for c in RrdReader(str(pipe.out_dir / "recording.rrd")).store().stream().to_chunks():
+        rb = c.to_record_batch()
+        if str(c.entity_path) == "/world/camera/image/instances" and "AnnotationContext:context" in rb.schema.names:
+            assert not c.is_static
+            for fr, ctxs in zip(rb.column("frame").to_pylist(), rb.column("AnnotationContext:context").to_pylist()):
+                named[fr] = {e["class_id"]: e["class_description"]["info"]["label"] for e in ctxs[0]}
+    assert named == {i: {0: "none", i * 1000 + 7: f"person {i}"} for i in range(5)}
 
 
 def test_rerun_cli_verifies_the_recording(tmp_path):
