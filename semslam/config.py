@@ -132,6 +132,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of config keys at top level, got {type(data).__name__}")
+    bad = [k for k in data if not isinstance(k, str)]
+    if bad:  # YAML allows any key ("? " alone is a null key); config keys are names
+        raise ConfigError(f"{p}: config keys must be names, got {bad[0]!r}")
     return data
 
 

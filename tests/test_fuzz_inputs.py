@@ -99,6 +99,14 @@ def test_config_loader_raw_text(tmp_path, text):
         assert "cfg.yaml" in str(e)
 
 
+@pytest.mark.parametrize("text", ["?", "1: 2", "recording: {}\n3.5: x"])
+def test_config_keys_that_are_not_names_are_a_config_error(tmp_path, text):
+    p = tmp_path / "cfg.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match="cfg.yaml: config keys must be names"):
+        build_config(p)
+
+
 @SETTINGS
 @given(
     rgb_bytes=st.binary(max_size=64),
