@@ -227,13 +227,19 @@ class Pipeline:
             stop.install()
             hook.semslam_run_start(run=run)
             warm = start - 1 if resume and start > 0 else None
+
+            def skip(i: int, err: FrameError) -> None:
+                """A bad frame (its read, or a deferred part a stage read): stop the run
+                naming it, or skip it with a warning and count it (``on_bad_frame``)."""
+                if cfg.source_options.on_bad_frame == "error":
+                    raise err
+                run.frames_skipped += i != warm
+                log.warning("skipping frame %d: %s", i, err)
+
             for i, frame, read_ms in self._frames(warm if warm is not None else start, n):
                 stop.check()
                 if isinstance(frame, FrameError):
-                    if cfg.source_options.on_bad_frame == "error":
-                        raise frame
-                    run.frames_skipped += i != warm
-                    log.warning("skipping frame %d: %s", i, frame)
+                    skip(i, frame)
                     continue
                 muted = ("detectors/",) if i % cfg.recording.intermediates_every else ()
                 ctx = FrameContext(run, frame, FrameLog(cfg.recording.enabled and i != warm, muted))
@@ -245,10 +251,7 @@ class Pipeline:
                 try:
                     fused, pose = self._process(frame, ctx, timings)
                 except FrameError as e:  # a stage read a deferred part of the frame (its labels) that is bad
-                    if cfg.source_options.on_bad_frame == "error":
-                        raise
-                    run.frames_skipped += 1
-                    log.warning("skipping frame %d: %s", i, e)
+                    skip(i, e)
                     continue
                 if masks_dir is not None:
                     _write_mask(safe_join(masks_dir, f"{frame.stamp_name}.png"), fused)
