@@ -67,6 +67,22 @@ def _row(key, keys, rows, n, shift, mask):
 
 
 @njit(cache=True, nogil=True)
+def _accumulate(acc, votes, r, x, y, z, c0, c1, c2, cid):
+    """Add one point (position, colour, and a class vote unless ``cid`` < 0) to buffer row ``r``."""
+    acc[r, 0] += x
+    acc[r, 1] += y
+    acc[r, 2] += z
+    acc[r, 3] += c0
+    acc[r, 4] += c1
+    acc[r, 5] += c2
+    acc[r, 6] += 1.0
+    if cid >= 0:
+        v = votes[r, cid]
+        if v < 65535:  # a saturating uint16 count
+            votes[r, cid] = v + 1
+
+
+@njit(cache=True, nogil=True)
 def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
     """Accumulate each point into its voxel's row (a new row for a new voxel); returns the
     new number of rows. The caller guarantees room for every point to be new."""
@@ -81,14 +97,7 @@ def _integrate(pts, voxel, cols, cids, keys, rows, n, acc, votes):
         else:
             r, n = _row(key, keys, rows, n, shift, mask)
             last_key, last_row = key, r
-        for c in range(3):
-            acc[r, c] += pts[i, c]
-            acc[r, 3 + c] += cols[i, c]
-        acc[r, 6] += 1.0
-        if has_cids:
-            v = votes[r, cids[i]]
-            if v < 65535:
-                votes[r, cids[i]] = v + 1
+        _accumulate(acc, votes, r, pts[i, 0], pts[i, 1], pts[i, 2], cols[i, 0], cols[i, 1], cols[i, 2], cids[i] if has_cids else -1)
     return n
 
 
@@ -119,17 +128,8 @@ def _integrate_depth(depth, mask, stride, fx, fy, cx, cy, dmin, dmax, T, rgb, la
             else:
                 r, n = _row(key, keys, rows, n, shift, mask_h)
                 last_key, last_row = key, r
-            acc[r, 0] += wx
-            acc[r, 1] += wy
-            acc[r, 2] += wz
-            for c in range(3):
-                acc[r, 3 + c] += rgb[v, u, c]
-            acc[r, 6] += 1.0
-            if has_labels:
-                cid = min(np.int64(labels[v, u]), votes.shape[1] - 1)
-                w = votes[r, cid]
-                if w < 65535:
-                    votes[r, cid] = w + 1
+            cid = min(np.int64(labels[v, u]), votes.shape[1] - 1) if has_labels else np.int64(-1)
+            _accumulate(acc, votes, r, wx, wy, wz, rgb[v, u, 0], rgb[v, u, 1], rgb[v, u, 2], cid)
     return n
 
 
