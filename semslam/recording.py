@@ -455,8 +455,9 @@ class Recorder:
             self.rec.log(self._p("world/trajectory/ground_truth"), rr.LineStrips3D([np.asarray(self._gt)], colors=[(40, 200, 40)], radii=0.005))
 
     def log_items(self, flog: FrameLog, at: tuple[int, float] | None = None) -> None:
-        """Log a frame's items; given the frame's ``(index, timestamp)``, its scalars join the
-        column batches of the per-frame metrics instead of a ``log`` call each."""
+        """Log a frame's items; given the frame's ``(index, timestamp)``, its scalars, JPEG
+        images, masks, segmentations, depth images and transforms join the column batches
+        (:meth:`_batched`) instead of a ``log`` call each."""
         for item in flog.items:
             if at is not None and not item.static and self._batched(item, at):
                 continue
