@@ -341,7 +341,6 @@ def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
         "detectors/lk_vibe/tracks/outliers": "points2d",
         "detectors/lk_vibe/prev_compensated": "image",
         "detectors/lk_vibe/depth_moved_in": "mask",
-        "detectors/lk_vibe/final": "mask",
         "detectors/lk_vibe/inlier_ratio": "scalar",
         "detectors/lk_vibe/median_flow_px": "scalar",
         "detectors/lk_vibe/compensated": "scalar",
@@ -351,6 +350,7 @@ def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
         expected.update({f"detectors/lk_vibe/{m}": "mask" for m in vibe_masks})
     for p, kind in expected.items():
         assert paths.get(p) == kind, p
+    assert "detectors/lk_vibe/final" not in paths  # the result itself: the pipeline logs it every frame
     if run_vibe == "auto":  # depth growing made the mask: ViBe+ was not run
         assert d.last["status"] == "depth" and not any(f"detectors/lk_vibe/{m}" in paths for m in vibe_masks)
     # nothing is collected when recording is off

@@ -450,8 +450,8 @@ class LKViBeDetector:
             log_.mask(f"{base}/updating", res.updating, label="not updated", color=(255, 200, 40))
         if last.get("depth_new") is not None:
             log_.mask(f"{base}/depth_moved_in", last["depth_new"], label="moved in", color=(255, 120, 40))
-        if last.get("final") is not None:
-            log_.mask(f"{base}/final", last["final"])
+        # the final mask is the detector's result: the pipeline logs it every frame, at the
+        # input size (world/camera/image/dynamic/lk_vibe)
 
 
 class PlainViBeDetector:
