@@ -90,6 +90,19 @@ def semslam_run_end(run: RunContext) -> None:
 
 
 @hookspec
+def semslam_frame_read(frame: Frame) -> None:
+    """Called as each frame is read, on the reader thread, before the stages get it: work that
+    depends on the frame alone (the recorder JPEG-encodes the colour image here, while the
+    image is still in the cache) overlaps the processing of earlier frames.
+
+    It runs beside the other hooks, on another thread: touch only ``frame`` (leave results in
+    ``frame.extras``) and the implementation's own thread-safe state. An exception is logged
+    with the frame's index; the frame goes on to the stages.
+    """
+
+
+
+@hookspec
 def semslam_segment(frame: Frame, ctx: FrameContext) -> list[Instance] | None:
     """Segment object instances in ``frame``.
 

@@ -27,7 +27,7 @@ from semslam.eval import MaskCounts, trajectory_errors
 from semslam.io import atomic_path, atomic_write_json, atomic_write_text, safe_join
 from semslam.logitems import FrameLog
 from semslam.plugins import Registry, get_plugin_manager
-from semslam.types import FrameResult, PoseEstimate
+from semslam.types import Frame, FrameResult, PoseEstimate
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,8 @@ class Pipeline:
     # -- the run ------------------------------------------------------------------------------
 
     def _frames(self, start: int, n: int):
-        """Read frames ``start..n-1`` on a background thread (decoding overlaps processing).
+        """Read frames ``start..n-1`` on a background thread (decoding overlaps processing),
+        each handed to ``semslam_frame_read`` there as it is read.
 
         Yields ``(index, frame_or_FrameError, read_ms)``.
         """
@@ -121,14 +122,23 @@ class Pipeline:
         import threading
 
         depth = max(0, self.config.source_options.prefetch)
+
+        def read(i: int) -> tuple[int, Frame | FrameError, float]:
+            t = time.perf_counter()
+            try:
+                f = self.source.frame(i)
+            except FrameError as e:
+                return i, e, (time.perf_counter() - t) * 1e3
+            ms = (time.perf_counter() - t) * 1e3
+            try:
+                self.pm.hook.semslam_frame_read(frame=f)
+            except Exception as e:  # noqa: BLE001 - work done ahead for a frame must not lose it
+                log.warning("frame %d: a plugin's semslam_frame_read failed: %s", i, e)
+            return i, f, ms
+
         if depth == 0:
             for i in range(start, n):
-                t = time.perf_counter()
-                try:
-                    f = self.source.frame(i)
-                except FrameError as e:
-                    f = e
-                yield i, f, (time.perf_counter() - t) * 1e3
+                yield read(i)
             return
         q: queue.Queue = queue.Queue(maxsize=depth)
         stop = threading.Event()
@@ -137,11 +147,8 @@ class Pipeline:
             for i in range(start, n):
                 if stop.is_set():
                     return
-                t = time.perf_counter()
                 try:
-                    item = (i, self.source.frame(i), (time.perf_counter() - t) * 1e3)
-                except FrameError as e:
-                    item = (i, e, (time.perf_counter() - t) * 1e3)
+                    item = read(i)
                 except BaseException as e:  # noqa: BLE001 - handed to the main thread
                     q.put(("error", e))
                     return

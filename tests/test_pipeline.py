@@ -258,3 +258,33 @@ def test_blas_threads_are_limited_during_the_run_and_restored_after(tmp_path, li
     assert probe.seen == ({1} if limit else set(before.values()))
     after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
     assert {k: after[k] for k in before} == before  # libraries loaded by the run (OpenCV's) are listed too
+
+
+@pytest.mark.parametrize("prefetch", [0, 2])
+def test_hook_frame_read_runs_as_frames_are_read_and_a_failing_one_loses_nothing(tmp_path, caplog, prefetch):
+    """``semslam_frame_read`` sees every frame before the stages do, on the reader thread
+    (inline without prefetch); one that raises is logged and the frame still goes through."""
+    import threading
+
+    seen: dict[int, str] = {}
+
+    class Reader:
+        @hookimpl
+        def semslam_frame_read(self, frame):
+            seen[frame.index] = threading.current_thread().name
+            frame.extras["probe"] = frame.index
+            if frame.index == 2:
+                raise RuntimeError("cannot prepare")
+
+    class Check:
+        @hookimpl
+        def semslam_update_map(self, frame, pose, static_mask, ctx):
+            assert frame.extras["probe"] == frame.index
+
+    cfg = _cfg(tmp_path, source_options={"frames": 5, "prefetch": prefetch}, recording={"enabled": False})
+    with caplog.at_level("WARNING", logger="semslam.pipeline"):
+        s = runner.run(cfg, observers=[Reader(), Check()])
+    assert s.metrics["frames"] == 5 and s.metrics.get("frames_skipped", 0) == 0
+    assert sorted(seen) == list(range(5))
+    assert set(seen.values()) == ({"MainThread"} if prefetch == 0 else {"semslam-reader"})
+    assert any("frame 2" in r.getMessage() and "cannot prepare" in r.getMessage() for r in caplog.records)
