@@ -22,12 +22,15 @@ Entity paths (all runs):
 
 Timelines: ``frame`` (sequence index) and ``time`` (sensor timestamp, seconds).
 
-The per-frame images, masks, depth, camera poses and scalars are held and sent as column
-batches (``send_columns``), one per entity every ``recording.batch_frames`` frames (30, about a
-second of a 30 Hz camera; sooner once they hold ``MAX_HELD_BYTES``), and the RGB frames are JPEG-encoded on a worker thread while the
-next frames are processed: a ``log`` call per item and frame cost the run's own thread 6.4 ms
-of a 7-Scenes frame, the batches 2.2 ms. A live viewer sees these rows up to a batch late; a
-run that stops, interrupted or failing, sends what it holds when it writes its outputs.
+The per-frame images, masks, depth, camera poses, 2D points and line strips and scalars are
+held and sent as column batches (``send_columns``), one per entity every
+``recording.batch_frames`` frames (30, about a second of a 30 Hz camera; sooner once they hold
+``MAX_HELD_BYTES``): a ``log`` call per item and frame cost the run's own thread 6.4 ms of a
+7-Scenes frame, the batches 1.1 ms. The colour image is JPEG-encoded, and the depth image
+converted, on the reader thread as the frame is read (``semslam_frame_read``); detectors' JPEG
+intermediates on a worker thread. Masks are copied into their batch's buffer as they come and
+go to Arrow from there. A live viewer sees these rows up to a batch late; a run that stops,
+interrupted or failing, sends what it holds when it writes its outputs.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-from rerun.components import ImageBufferBatch
+from rerun.components import ColorBatch, ImageBufferBatch, ImageFormatBatch, LineStrip2DBatch, Position2DBatch, RadiusBatch, TextBatch
 
 from semslam.classes import CLASSES
 from semslam.hookspecs import hookimpl
@@ -176,47 +179,127 @@ def _batcher_config() -> rr.ChunkBatcherConfig:
 MAX_HELD_BYTES = 64 << 20
 
 
-def _blob_column(arrays: list[np.ndarray]) -> pa.Array:
+def _blob_column(arrays: list[np.ndarray] | np.ndarray) -> pa.Array:
     """Image buffers as one Arrow column, one row per array, over a single concatenated copy
-    (rerun's own conversion copies each buffer twice more)."""
-    flat = np.concatenate([np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays])
+    (rerun's own conversion copies each buffer twice more); rows of one contiguous ``n x H x W``
+    buffer go over as they are."""
+    if isinstance(arrays, np.ndarray):
+        flat = arrays.reshape(-1).view(np.uint8)
+    else:
+        flat = np.concatenate([np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays])
     offsets = np.zeros(len(arrays) + 1, np.int32)
     np.cumsum([a.nbytes for a in arrays], out=offsets[1:])
     inner = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=ImageBufferBatch._ARROW_DATATYPE)
 
 
-def _formats(arrays: list[np.ndarray]) -> list[rr.encodings.ImageFormat]:
-    return [rr.encodings.ImageFormat(width=a.shape[1], height=a.shape[0], channel_datatype=rr.encodings.ChannelDatatype.from_np_dtype(a.dtype)) for a in arrays]
+def _formats(arrays: list[np.ndarray]) -> pa.Array:
+    """The images' ``ImageFormat`` column, one format converted per distinct size and type."""
+    keys = [(a.shape[1], a.shape[0], a.dtype) for a in arrays]
+    index = {k: i for i, k in enumerate(dict.fromkeys(keys))}
+    table = ImageFormatBatch([rr.encodings.ImageFormat(width=w, height=h, channel_datatype=rr.encodings.ChannelDatatype.from_np_dtype(dt)) for w, h, dt in index]).as_arrow_array()
+    return table.take(pa.array([index[k] for k in keys], pa.int32()))
 
 
 def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
-    return np.clip(np.nan_to_num(depth_m) * 1000.0, 0, 65535).astype(np.uint16)
+    """Depth in metres as uint16 millimetres: NaN and below zero 0, beyond 65.535 m 65535."""
+    mm = np.multiply(depth_m, 1000.0)
+    np.fmax(mm, 0.0, out=mm)  # NaN (either operand) and -inf -> 0
+    np.minimum(mm, 65535.0, out=mm)
+    return mm.astype(np.uint16)
 
 
-def _columns(kind: str, data: list[Any]):
-    """The column batch of one entity's held rows of ``kind``."""
+#: the optional per-instance components a batched 2D shape row may carry
+_SHAPE_EXTRAS = {"points2d": {"colors": ColorBatch, "radii": RadiusBatch, "labels": TextBatch}, "lines2d": {"colors": ColorBatch, "radii": RadiusBatch}}
+
+
+def _shape_row(kind: str, d: dict[str, Any]) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+    """A ``points2d`` / ``lines2d`` item held for its batch: its points (a float32 copy), the
+    strips' point offsets (lines), and the optional components it gives."""
+    if kind == "points2d":
+        pts, offsets = np.array(d["xy"], dtype=np.float32).reshape(-1, 2), None
+    else:
+        strips = d["strips"]
+        if isinstance(strips, np.ndarray) and strips.ndim == 3:  # n strips of k points each
+            pts = np.array(strips, dtype=np.float32).reshape(-1, 2)
+            offsets = np.arange(strips.shape[0] + 1, dtype=np.int32) * strips.shape[1]
+        else:
+            parts = [np.asarray(p, dtype=np.float32).reshape(-1, 2) for p in strips]
+            pts = np.concatenate(parts) if parts else np.zeros((0, 2), np.float32)
+            offsets = np.zeros(len(parts) + 1, np.int32)
+            np.cumsum([len(p) for p in parts], out=offsets[1:])
+    return pts, offsets, {n: d[n] for n in _SHAPE_EXTRAS[kind] if d.get(n) is not None}
+
+
+def _shape_columns(kind: str, rows: list[tuple[np.ndarray, np.ndarray | None, dict[str, Any]]]) -> list[Any]:
+    """The column batch of an entity's held 2D points or line strips: every row's points in one
+    Arrow array (rerun's own conversion walks line strips one by one in Python), each optional
+    component partitioned by its own lengths (a row without it shows the defaults)."""
+    pts = np.concatenate([r[0] for r in rows]) if rows else np.zeros((0, 2), np.float32)
+    points = pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1), pa.float32()), type=Position2DBatch._ARROW_DATATYPE)
+    if kind == "points2d":
+        arch, field, main, lengths = rr.Points2D, "positions", points, [len(r[0]) for r in rows]
+    else:
+        starts, base = [], 0
+        for p, o, _ in rows:
+            starts.append(o[:-1] + base)
+            base += len(p)
+        offsets = np.concatenate([*starts, np.array([base], np.int32)]).astype(np.int32)
+        arch, field, lengths = rr.LineStrips2D, "strips", [len(r[1]) - 1 for r in rows]
+        main = pa.ListArray.from_arrays(pa.array(offsets), points, type=LineStrip2DBatch._ARROW_DATATYPE)
+    cols = list(arch.columns(**{field: main}).partition(lengths))
+    for name, batch in _SHAPE_EXTRAS[kind].items():
+        if any(name in r[2] for r in rows):
+            seen: dict[str, pa.Array] = {}  # a colour or radius repeated row after row is converted once
+
+            def arrow(v: Any, batch=batch, seen=seen) -> pa.Array:
+                if isinstance(v, np.ndarray):
+                    return batch(v).as_arrow_array()
+                key = repr(v)
+                if key not in seen:
+                    seen[key] = batch(v).as_arrow_array()
+                return seen[key]
+
+            arrays = [arrow(r[2][name]) if name in r[2] else None for r in rows]
+            values = pa.concat_arrays([a for a in arrays if a is not None])
+            cols.extend(arch.columns(**{name: values}).partition([0 if a is None else len(a) for a in arrays]))
+    return cols
+
+
+def _columns(kind: str, data: list[Any], buffer: np.ndarray | None = None):
+    """The column batch of one entity's held rows of ``kind`` (masks: ``buffer``, when given, holds
+    them all, one after another)."""
     if kind == "jpeg":
         return rr.EncodedImage.columns(blob=data, media_type=["image/jpeg"] * len(data))
     if kind == "mask":
-        return rr.SegmentationImage.columns(buffer=_blob_column(data), format=_formats(data))
+        return rr.SegmentationImage.columns(buffer=_blob_column(buffer if buffer is not None else data), format=_formats(data))
     if kind == "depth":
         return rr.DepthImage.columns(buffer=_blob_column(data), format=_formats(data), meter=[1000.0] * len(data))
     if kind == "transform":
         Ts = np.asarray(data, dtype=float)
         return rr.Transform3D.columns(translation=Ts[:, :3, 3], mat3x3=Ts[:, :3, :3])
+    if kind in _SHAPE_EXTRAS:
+        return _shape_columns(kind, data)
     raise ValueError(f"unknown row kind {kind!r}")
 
 
 class _Rows:
-    """One entity's rows of a batched kind (``jpeg``, ``mask``, ``depth``, ``transform``) not sent yet."""
+    """One entity's rows of a batched kind (``jpeg``, ``mask``, ``depth``, ``transform``,
+    ``points2d``, ``lines2d``) not sent yet."""
 
-    __slots__ = ("frames", "stamps", "data")
+    __slots__ = ("frames", "stamps", "data", "slab", "in_slab")
 
     def __init__(self) -> None:
         self.frames: list[int] = []
         self.stamps: list[float] = []
         self.data: list[Any] = []
+        self.slab: np.ndarray | None = None  # a batch's masks, copied into one buffer as they come
+        self.in_slab = 0  # data[:in_slab] are slab[:in_slab]
+
+    def buffer(self) -> np.ndarray | list[Any]:
+        """The rows' images as one ``n x H x W`` buffer when they all went into the slab."""
+        n = len(self.data)
+        return self.slab[:n] if self.slab is not None and n and self.in_slab == n else self.data
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -231,6 +314,14 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(data[i + 5 : i + 7], "big")
         i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
     return None
+
+
+#: ``Frame.extras`` key of the colour JPEG the recorder encoded on the reader thread (bytes, and
+#: the shape of the image it encoded)
+_READ_JPEG = "_recording_jpeg"
+#: ... and of the depth image it converted there (millimetres at the depth pinhole's size, and the
+#: shape of the depth image it came from)
+_READ_DEPTH = "_recording_depth"
 
 
 def _source_jpeg(frame) -> bytes | None:
@@ -301,6 +392,30 @@ class Recorder:
         rec.log(self._p("run/info"), rr.TextDocument(f"source: {run.source_description}\nrerun-sdk: {RERUN_VERSION}"), static=True)
 
     @hookimpl
+    def semslam_frame_read(self, frame) -> None:
+        """JPEG-encode the colour image on the reader thread, as the frame is read: the decoded
+        image is still in the cache, and the encoding overlaps earlier frames' processing
+        (7-Scenes, 100 frames: 1.45 ms of CPU per frame against 1.7 on the encoder thread)."""
+        cfg = self.cfg
+        if cfg is None:
+            return
+        try:
+            if not (cfg.source_jpeg and _source_jpeg(frame) is not None):
+                frame.extras[_READ_JPEG] = (_jpeg(frame.rgb, cfg.jpeg_quality), frame.rgb.shape)
+            if cfg.log_depth and frame.index % cfg.depth_every == 0:
+                frame.extras[_READ_DEPTH] = (self._depth_row(frame.depth), frame.depth.shape)
+        except Exception as e:  # noqa: BLE001 - semslam_frame_done does it again, or warns
+            log.debug("frame %d: preparing the recording's images on the reader thread failed: %s", frame.index, e)
+
+    def _depth_row(self, d: np.ndarray) -> np.ndarray:
+        """A depth image as logged: resampled to the depth pinhole's size, in millimetres."""
+        if self._depth_size == (d.shape[1] // 2, d.shape[0] // 2) and d.shape[1] % 2 == d.shape[0] % 2 == 0:
+            d = d[::2, ::2]  # what INTER_NEAREST picks at half size, without resampling
+        elif self._depth_size != (d.shape[1], d.shape[0]):
+            d = cv2.resize(d, self._depth_size, interpolation=cv2.INTER_NEAREST)
+        return _depth_mm(d)
+
+    @hookimpl
     def semslam_frame_done(self, result, ctx) -> None:
         rec, cfg = self.rec, self.cfg
         f = result.frame
@@ -309,19 +424,18 @@ class Recorder:
         rec.set_time("time", duration=at[1])
         T = result.pose.pose
         self._row("transform", "world/camera", at, T)
-        src_jpeg = _source_jpeg(f) if cfg.source_jpeg else None
-        self._row("jpeg", "world/camera/image/rgb", at, src_jpeg if src_jpeg is not None else self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality))
+        jpeg = _source_jpeg(f) if cfg.source_jpeg else None
+        if jpeg is None:
+            done = f.extras.pop(_READ_JPEG, None)
+            jpeg = done[0] if done is not None and done[1] == f.rgb.shape else self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality)
+        self._row("jpeg", "world/camera/image/rgb", at, jpeg)
         if cfg.log_depth and f.index % cfg.depth_every == 0:
-            d = f.depth
-            if self._depth_size == (d.shape[1] // 2, d.shape[0] // 2) and d.shape[1] % 2 == d.shape[0] % 2 == 0:
-                d = d[::2, ::2]  # what INTER_NEAREST picks at half size, without resampling
-            elif cfg.depth_scale != 1.0:
-                d = cv2.resize(d, self._depth_size, interpolation=cv2.INTER_NEAREST)
-            self._row("depth", "world/camera/depth/image", at, _depth_mm(d))
+            done = f.extras.pop(_READ_DEPTH, None)
+            self._row("depth", "world/camera/depth/image", at, done[0] if done is not None and done[1] == f.depth.shape else self._depth_row(f.depth))
         if cfg.log_masks:
             for m in result.masks:
-                self._row("mask", f"world/camera/image/dynamic/{m.detector}", at, m.mask.astype(np.uint8))
-            self._row("mask", "world/camera/image/dynamic/fused", at, result.fused_mask.astype(np.uint8))
+                self._mask_row(f"world/camera/image/dynamic/{m.detector}", at, m.mask, np.uint8)
+            self._mask_row("world/camera/image/dynamic/fused", at, result.fused_mask, np.uint8)
         self._est.append(T[:3, 3].copy())
         if f.gt_pose is not None:
             self._gt.append(f.gt_pose[:3, 3].copy())
@@ -375,6 +489,26 @@ class Recorder:
         rows.data.append(data)
         self._held_bytes += getattr(data, "nbytes", 0)
 
+    def _mask_row(self, path: str, at: tuple[int, float], img: Any, dtype: Any = None) -> None:
+        """Hold a mask or segmentation image (as ``dtype``; its own by default): copied into its
+        batch's buffer, which goes to Arrow as it is at the flush (an image of another size, or
+        past the buffer's rows, is held as a copy of its own)."""
+        img = np.asarray(img)
+        dtype = np.dtype(dtype or img.dtype)
+        rows = self._rows.get(("mask", path))
+        if rows is None:
+            rows = self._rows[("mask", path)] = _Rows()
+        n = len(rows.data)
+        if n == 0 and img.ndim == 2:
+            rows.slab = np.empty((max(1, self.cfg.batch_frames if self.cfg else 1), *img.shape), dtype)
+        slab = rows.slab
+        if slab is not None and rows.in_slab == n < len(slab) and slab.shape[1:] == img.shape and slab.dtype == dtype:
+            np.copyto(slab[n], img, casting="unsafe")
+            rows.in_slab += 1
+            self._row("mask", path, at, slab[n])
+        else:
+            self._row("mask", path, at, img.astype(dtype))
+
     def _flush(self, wait: bool = False) -> None:
         """Send the rows held since the last flush: one column batch per entity (far cheaper
         than a ``log`` call per value and frame; images and masks go over as one buffer).
@@ -398,7 +532,8 @@ class Recorder:
                 frames, stamps, data = self._encoded(path, frames, stamps, data)
                 if not data:
                     continue
-            self._send_safely(path, frames, stamps, lambda kind=kind, data=data: _columns(kind, data))
+            buf = rows.buffer() if kind == "mask" else None
+            self._send_safely(path, frames, stamps, lambda kind=kind, data=data, buf=buf: _columns(kind, data, buf if isinstance(buf, np.ndarray) else None))
         self._frames_since_flush = 0
 
     def _encoded(self, path: str, frames: list[int], stamps: list[float], data: list[Any]) -> tuple[list[int], list[float], list[bytes]]:
@@ -432,9 +567,9 @@ class Recorder:
         elif k == "image" and d.get("jpeg_quality") is not None and d["image"].dtype == np.uint8:
             self._row("jpeg", item.path, at, self._encoder.submit(_jpeg, d["image"], d["jpeg_quality"]))
         elif k == "mask":
-            self._row("mask", item.path, at, np.asarray(d["mask"]).astype(np.uint8))
+            self._mask_row(item.path, at, d["mask"], np.uint8)
         elif k == "segmentation":  # instance / class ids: a segmentation image like a mask, its dtype kept
-            self._row("mask", item.path, at, np.array(d["ids"], copy=True))
+            self._mask_row(item.path, at, d["ids"])
             if d.get("classes"):  # what this frame's ids stand for (instance ids differ from frame to frame)
                 try:
                     self.rec.log(self._p(item.path), _annotations(d["classes"]))
@@ -444,6 +579,8 @@ class Recorder:
             self._row("depth", item.path, at, _depth_mm(d["depth"]))
         elif k == "transform":
             self._row("transform", item.path, at, np.asarray(d["pose"], dtype=float))
+        elif k in _SHAPE_EXTRAS:
+            self._row(k, item.path, at, _shape_row(k, d))
         else:
             return False
         return True

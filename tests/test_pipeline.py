@@ -260,6 +260,59 @@ def test_blas_threads_are_limited_during_the_run_and_restored_after(tmp_path, li
     assert {k: after[k] for k in before} == before  # libraries loaded by the run (OpenCV's) are listed too
 
 
+def test_2d_points_and_line_strips_go_in_batches_and_read_back_at_their_frames(tmp_path):
+    """Points and line strips a stage logs join the column batches (batches of 3 over 7
+    frames): each frame's points, strips (of different lengths), colours and radii read back
+    at that frame; a frame that gives no colour has none."""
+    from rerun.chunk import RrdReader
+
+    from semslam.pipeline import Pipeline
+    from semslam.recording import Recorder
+
+    def pts(i):
+        return np.arange(2 * (i + 1), dtype=np.float32).reshape(-1, 2) + 10 * i
+
+    def strips(i):
+        return [np.full((k + 2, 2), i + k, np.float32) for k in range(i % 3 + 1)]
+
+    class Logger:
+        @hookimpl
+        def semslam_update_map(self, frame, pose, static_mask, ctx):
+            i = frame.index
+            ctx.log.points2d("detectors/logger/points", pts(i), colors=None if i == 4 else (i, 2 * i, 3 * i), radii=0.5 + i)
+            ctx.log.lines2d("detectors/logger/flow", strips(i), colors=[(200, 0, i)] * len(strips(i)))
+            ctx.log.lines2d("detectors/logger/pairs", np.stack([pts(i), pts(i) + 1], axis=1))
+
+    cfg = _cfg(tmp_path, source_options={"frames": 7}, recording={"batch_frames": 3, "intermediates_every": 1})
+    pipe = Pipeline(cfg, observers=[Logger()])
+    pipe.observers.append(Recorder(pipe.out_dir / "recording.rrd"))
+    pipe.run()
+    rows: dict[str, dict[int, dict]] = {}
+    for c in RrdReader(str(pipe.out_dir / "recording.rrd")).store().stream().to_chunks():
+        ent = str(c.entity_path)
+        if not ent.startswith("/detectors/logger/") or c.is_static:
+            continue
+        rb = c.to_record_batch()
+        cols = {n.split(":")[1]: rb.column(n).to_pylist() for n in rb.schema.names if ":" in n}
+        for j, fr in enumerate(rb.column("frame").to_pylist()):
+            rows.setdefault(ent.rsplit("/", 1)[1], {})[fr] = {k: v[j] for k, v in cols.items()}
+    assert sorted(rows["points"]) == sorted(rows["flow"]) == sorted(rows["pairs"]) == list(range(7))
+    for i in range(7):
+        p = rows["points"][i]
+        assert np.allclose(p["positions"], pts(i))
+        assert p["radii"] == [pytest.approx(0.5 + i)]
+        if i == 4:
+            assert not p.get("colors")
+        else:
+            assert p["colors"] == [(i << 24) | (2 * i << 16) | (3 * i << 8) | 0xFF]
+        f = rows["flow"][i]
+        assert len(f["strips"]) == len(strips(i))
+        for got, want in zip(f["strips"], strips(i)):
+            assert np.allclose(got, want)
+        assert f["colors"] == [(200 << 24) | (i << 8) | 0xFF] * len(strips(i))
+        assert np.allclose(rows["pairs"][i]["strips"], np.stack([pts(i), pts(i) + 1], axis=1))
+
+
 @pytest.mark.parametrize("prefetch", [0, 2])
 def test_hook_frame_read_runs_as_frames_are_read_and_a_failing_one_loses_nothing(tmp_path, caplog, prefetch):
     """``semslam_frame_read`` sees every frame before the stages do, on the reader thread
