@@ -45,7 +45,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-from rerun.components import ColorBatch, ImageBufferBatch, ImageFormatBatch, LineStrip2DBatch, Position2DBatch, RadiusBatch, TextBatch
+from rerun.components import ColorBatch, ImageBufferBatch, ImageFormatBatch, LineStrip2DBatch, Position2DBatch, RadiusBatch, TextBatch, TransformMat3x3Batch, Translation3DBatch
 
 from semslam.classes import CLASSES
 from semslam.hookspecs import hookimpl
@@ -185,10 +185,12 @@ def _blob_column(arrays: list[np.ndarray] | np.ndarray) -> pa.Array:
     buffer go over as they are."""
     if isinstance(arrays, np.ndarray):
         flat = arrays.reshape(-1).view(np.uint8)
+    elif arrays and isinstance(arrays[0], bytes):  # encoded images
+        flat = np.frombuffer(b"".join(arrays), np.uint8)
     else:
         flat = np.concatenate([np.ascontiguousarray(a).reshape(-1).view(np.uint8) for a in arrays])
     offsets = np.zeros(len(arrays) + 1, np.int32)
-    np.cumsum([a.nbytes for a in arrays], out=offsets[1:])
+    np.cumsum([len(a) if isinstance(a, bytes) else a.nbytes for a in arrays], out=offsets[1:])
     inner = pa.Array.from_buffers(pa.uint8(), flat.size, [None, pa.py_buffer(flat)])
     return pa.ListArray.from_arrays(pa.array(offsets), inner, type=ImageBufferBatch._ARROW_DATATYPE)
 
@@ -207,6 +209,34 @@ def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
     np.fmax(mm, 0.0, out=mm)  # NaN (either operand) and -inf -> 0
     np.minimum(mm, 65535.0, out=mm)
     return mm.astype(np.uint16)
+
+
+class _Arrow:
+    """An Arrow array already of a component's type, as rerun's ``ComponentBatchLike``."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _column(descriptor: Any, array: pa.Array, lengths: Any = None) -> rr.ComponentColumn:
+    """A component column of ``array``'s values, ``lengths`` of them per row (one by default),
+    built without rerun's per-archetype conversions (about half the cost of a small send)."""
+    if lengths is None:
+        offsets = np.arange(len(array) + 1, dtype=np.int32)
+    else:
+        offsets = np.zeros(len(lengths) + 1, np.int32)
+        np.cumsum(lengths, out=offsets[1:])
+    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=offsets)
+
+
+def _fixed_lists(values: np.ndarray, dtype: pa.DataType) -> pa.Array:
+    """Rows of ``values`` (n x k) as a ``fixed_size_list<float32>[k]`` array of type ``dtype``."""
+    return pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1), pa.float32()), type=dtype)
 
 
 #: the optional per-instance components a batched 2D shape row may carry
@@ -236,7 +266,7 @@ def _shape_columns(kind: str, rows: list[tuple[np.ndarray, np.ndarray | None, di
     Arrow array (rerun's own conversion walks line strips one by one in Python), each optional
     component partitioned by its own lengths (a row without it shows the defaults)."""
     pts = np.concatenate([r[0] for r in rows]) if rows else np.zeros((0, 2), np.float32)
-    points = pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1), pa.float32()), type=Position2DBatch._ARROW_DATATYPE)
+    points = _fixed_lists(pts, Position2DBatch._ARROW_DATATYPE)
     if kind == "points2d":
         arch, field, main, lengths = rr.Points2D, "positions", points, [len(r[0]) for r in rows]
     else:
@@ -247,7 +277,7 @@ def _shape_columns(kind: str, rows: list[tuple[np.ndarray, np.ndarray | None, di
         offsets = np.concatenate([*starts, np.array([base], np.int32)]).astype(np.int32)
         arch, field, lengths = rr.LineStrips2D, "strips", [len(r[1]) - 1 for r in rows]
         main = pa.ListArray.from_arrays(pa.array(offsets), points, type=LineStrip2DBatch._ARROW_DATATYPE)
-    cols = list(arch.columns(**{field: main}).partition(lengths))
+    cols = [_column(getattr(arch, f"descriptor_{field}")(), main, lengths)]
     for name, batch in _SHAPE_EXTRAS[kind].items():
         if any(name in r[2] for r in rows):
             seen: dict[str, pa.Array] = {}  # a colour or radius repeated row after row is converted once
@@ -262,7 +292,7 @@ def _shape_columns(kind: str, rows: list[tuple[np.ndarray, np.ndarray | None, di
 
             arrays = [arrow(r[2][name]) if name in r[2] else None for r in rows]
             values = pa.concat_arrays([a for a in arrays if a is not None])
-            cols.extend(arch.columns(**{name: values}).partition([0 if a is None else len(a) for a in arrays]))
+            cols.append(_column(getattr(arch, f"descriptor_{name}")(), values, [0 if a is None else len(a) for a in arrays]))
     return cols
 
 
@@ -270,14 +300,19 @@ def _columns(kind: str, data: list[Any], buffer: np.ndarray | None = None):
     """The column batch of one entity's held rows of ``kind`` (masks: ``buffer``, when given, holds
     them all, one after another)."""
     if kind == "jpeg":
-        return rr.EncodedImage.columns(blob=data, media_type=["image/jpeg"] * len(data))
+        arch = rr.EncodedImage
+        return [_column(arch.descriptor_blob(), _blob_column(data)), _column(arch.descriptor_media_type(), pa.array(["image/jpeg"] * len(data), pa.string()))]
     if kind == "mask":
-        return rr.SegmentationImage.columns(buffer=_blob_column(buffer if buffer is not None else data), format=_formats(data))
+        arch = rr.SegmentationImage
+        return [_column(arch.descriptor_buffer(), _blob_column(buffer if buffer is not None else data)), _column(arch.descriptor_format(), _formats(data))]
     if kind == "depth":
-        return rr.DepthImage.columns(buffer=_blob_column(data), format=_formats(data), meter=[1000.0] * len(data))
+        arch = rr.DepthImage
+        meter = pa.array(np.full(len(data), 1000.0, np.float32))
+        return [_column(arch.descriptor_buffer(), _blob_column(data)), _column(arch.descriptor_format(), _formats(data)), _column(arch.descriptor_meter(), meter)]
     if kind == "transform":
         Ts = np.asarray(data, dtype=float)
-        return rr.Transform3D.columns(translation=Ts[:, :3, 3], mat3x3=Ts[:, :3, :3])
+        mats = Ts[:, :3, :3].transpose(0, 2, 1).reshape(-1, 9)  # rerun's Mat3x3 is column-major
+        return [_column(rr.Transform3D.descriptor_translation(), _fixed_lists(Ts[:, :3, 3], Translation3DBatch._ARROW_DATATYPE)), _column(rr.Transform3D.descriptor_mat3x3(), _fixed_lists(mats, TransformMat3x3Batch._ARROW_DATATYPE))]
     if kind in _SHAPE_EXTRAS:
         return _shape_columns(kind, data)
     raise ValueError(f"unknown row kind {kind!r}")
@@ -363,6 +398,7 @@ class Recorder:
         self._rows: dict[tuple[str, str], _Rows] = {}  # (kind, path) -> images, masks, depth, transforms not sent yet
         self._frames_since_flush = 0
         self._held_bytes = 0  # image and mask bytes in self._rows
+        self._indexes: dict[tuple, list[rr.TimeColumn]] = {}  # a flush's time columns, by rows' frames and stamps
         self._encoder: ThreadPoolExecutor | None = None
 
     def _p(self, path: str) -> str:
@@ -515,9 +551,10 @@ class Recorder:
         JPEG images still being encoded wait for the next flush unless ``wait``. An entity
         whose rows cannot be sent is left out with a warning, like a bad log item: the rest of
         the recording, and the run, go on."""
+        self._indexes = {}
         for path, (frames, stamps, values) in self._scalars.items():
             if frames:
-                self._send_safely(path, frames, stamps, lambda: rr.Scalars.columns(scalars=values))
+                self._send_safely(path, frames, stamps, lambda: [_column(rr.Scalars.descriptor_scalars(), pa.array(np.asarray(values, np.float64)))])
         self._scalars = {}
         rows_by_entity, self._rows = self._rows, {}
         self._held_bytes = 0
@@ -556,8 +593,12 @@ class Recorder:
             log.warning("cannot log %s for frames %d-%d: %s", path, frames[0], frames[-1], e)
 
     def _send(self, path: str, frames: list[int], stamps: list[float], columns) -> None:
-        nanos = np.round(np.asarray(stamps, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")  # set_time's rounding, in one pass
-        self.rec.send_columns(self._p(path), indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64)), rr.TimeColumn("time", duration=nanos)], columns=columns)
+        key = (tuple(frames), tuple(stamps))  # most entities of a batch have rows at the same frames
+        indexes = self._indexes.get(key)
+        if indexes is None:
+            nanos = np.round(np.asarray(stamps, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")  # set_time's rounding, in one pass
+            indexes = self._indexes[key] = [rr.TimeColumn("frame", sequence=np.asarray(frames, np.int64)), rr.TimeColumn("time", duration=nanos)]
+        self.rec.send_columns(self._p(path), indexes=indexes, columns=columns)
 
     def _batched(self, item: LogItem, at: tuple[int, float]) -> bool:
         """Hold a frame's item for the column batches when its kind has one; False: log it now."""
