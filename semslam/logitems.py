@@ -14,7 +14,7 @@ own intermediates under ``detectors/<detector>/...``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -44,8 +44,13 @@ class FrameLog:
         if self.wants(path):
             self.items.append(LogItem(kind, path, data, static))
 
-    def image(self, path: str, rgb: np.ndarray, jpeg_quality: int | None = 80) -> None:
-        """An RGB (H x W x 3 uint8) or grey (H x W uint8) image; JPEG-compressed unless quality is None."""
+    def image(self, path: str, rgb: np.ndarray | Callable[[], np.ndarray], jpeg_quality: int | None = 80) -> None:
+        """An RGB (H x W x 3 uint8) or grey (H x W uint8) image; JPEG-compressed unless quality is None.
+
+        ``rgb`` may also be a function of no arguments that makes the image (a warp, say): the
+        recorder calls it where it encodes the JPEG, off the run's thread, so it must only read
+        arrays that nothing changes afterwards.
+        """
         self._add("image", path, image=rgb, jpeg_quality=jpeg_quality)
 
     def depth(self, path: str, depth_m: np.ndarray) -> None:

@@ -369,7 +369,10 @@ def _source_jpeg(frame) -> bytes | None:
     return data if size == (frame.rgb.shape[1], frame.rgb.shape[0]) else None
 
 
-def _jpeg(img: np.ndarray, quality: int) -> bytes:
+def _jpeg(img: np.ndarray | Callable[[], np.ndarray], quality: int) -> bytes:
+    """JPEG bytes of an RGB or grey uint8 image (or of what a function of no arguments makes)."""
+    if callable(img):
+        img = img()
     if img.ndim == 3 and img.shape[2] == 3:
         bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)  # a contiguous copy: encodes twice as fast as a reversed view
     else:
@@ -605,7 +608,7 @@ class Recorder:
         d, k = item.data, item.kind
         if k == "scalar":
             self._scalar(item.path, at[0], at[1], d["value"])  # a float already (FrameLog.scalar)
-        elif k == "image" and d.get("jpeg_quality") is not None and d["image"].dtype == np.uint8:
+        elif k == "image" and d.get("jpeg_quality") is not None and (callable(d["image"]) or d["image"].dtype == np.uint8):
             self._row("jpeg", item.path, at, self._encoder.submit(_jpeg, d["image"], d["jpeg_quality"]))
         elif k == "mask":
             self._mask_row(item.path, at, d["mask"], np.uint8)
@@ -659,7 +662,7 @@ def _archetype(item: LogItem) -> Any:
     d = item.data
     k = item.kind
     if k == "image":
-        img = d["image"]
+        img = d["image"]() if callable(d["image"]) else d["image"]
         if d.get("jpeg_quality") is not None and img.dtype == np.uint8:
             return rr.EncodedImage(contents=_jpeg(img, d["jpeg_quality"]), media_type="image/jpeg")
         return rr.Image(img)

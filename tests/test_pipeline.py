@@ -141,6 +141,7 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
             img = np.zeros((0, 0, 3), np.uint8) if frame.index == 2 else frame.rgb  # JPEG encoding fails on an empty image
             ctx.log.image("detectors/logger/image", img)
             ctx.log.image("detectors/logger/raw", frame.rgb, jpeg_quality=None)  # an rr.Image, logged as it comes
+            ctx.log.image("detectors/logger/lazy", lambda rgb=frame.rgb: np.ascontiguousarray(rgb[::-1]))  # made where it is encoded
             ids = np.full(frame.shape, frame.index * 1000 + 7, np.uint16)  # ids beyond 255 need 16 bits
             ids[: frame.index + 1] = 0
             ctx.log.segmentation("world/camera/image/instances", ids, {frame.index * 1000 + 7: (f"person {frame.index}", (200, 30, 30))})
@@ -154,6 +155,10 @@ def test_an_image_that_cannot_be_encoded_loses_only_its_own_row(tmp_path, caplog
     assert sorted(read_images(pipe.out_dir / "recording.rrd", "detectors/logger/image")) == [0, 1, 3, 4]
     assert sorted(read_images(pipe.out_dir / "recording.rrd", "world/camera/image/rgb")) == list(range(5))
     assert any("detectors/logger/image at frame 2" in r.getMessage() for r in caplog.records)
+    lazy = read_images(pipe.out_dir / "recording.rrd", "detectors/logger/lazy")
+    assert sorted(lazy) == list(range(5))
+    assert all(np.abs(lazy[i].astype(int) - pipe.source.frame(i).rgb[::-1]).mean() < 6 for i in lazy)
+    assert np.abs(lazy[0].astype(int) - pipe.source.frame(0).rgb).mean() > 12  # the flip shows (twice the tolerance above)
     raw = read_images(pipe.out_dir / "recording.rrd", "detectors/logger/raw")
     assert sorted(raw) == list(range(5)) and np.array_equal(raw[3], pipe.source.frame(3).rgb)
     ids = read_images(pipe.out_dir / "recording.rrd", "world/camera/image/instances")

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import logging
 import time
+from functools import partial
 from typing import Any
 
 import cv2
@@ -442,7 +443,7 @@ class LKViBeDetector:
         if last.get("prev_img") is not None and gm is not None and gm.ok:
             prev = last["prev_img"]
             h, w = prev.shape[:2]
-            log_.image(f"{base}/prev_compensated", cv2.warpPerspective(prev, gm.H, (w, h)))
+            log_.image(f"{base}/prev_compensated", partial(cv2.warpPerspective, prev, gm.H, (w, h)))  # warped where it is encoded
         res: ViBeResult | None = last.get("vibe")
         if res is not None:
             log_.mask(f"{base}/foreground", res.foreground)
