@@ -61,3 +61,37 @@ def test_scalar_column_matches_reruns():
 def test_encoded_image_columns_match_reruns():
     blobs = [b"\xff\xd8abc", b"", b"\xff\xd8" + bytes(range(256))]
     _same(R._columns("jpeg", blobs), rr.EncodedImage.columns(blob=blobs, media_type=["image/jpeg"] * 3))
+
+
+def test_a_batch_buffer_is_reused_only_once_nothing_else_holds_it(tmp_path):
+    rec = R.Recorder(tmp_path / "r.rrd")
+    shape, u8 = (3, 4, 5), np.dtype(np.uint8)
+    a = rec._slab(shape, u8)
+    first = id(a)
+    arrow = R._blob_column(a[:2])  # what a sent batch leaves with rerun until it is written
+    del a
+    b = rec._slab(shape, u8)  # a batch being filled holds its buffer
+    assert id(b) != first  # the first is still held by its Arrow column: a fresh buffer
+    assert id(rec._slab((3, 4, 6), u8)) not in (first, id(b))  # another size never shares one
+    del arrow
+    c = rec._slab(shape, u8)
+    assert id(c) == first and rec.slabs_reused == 1
+    assert id(rec._slab(shape, u8)) not in (first, id(b))  # both held (c and b): a third
+
+
+def test_jpeg_encoding_round_trips_colour_and_grey_and_names_a_bad_image():
+    import cv2
+    import pytest
+
+    rng = np.random.default_rng(3)
+    rgb = cv2.GaussianBlur(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8), (7, 7), 2)
+    rgb[:, :32, 0] = 250  # a red half: channel order shows
+    back = cv2.cvtColor(cv2.imdecode(np.frombuffer(R._jpeg(rgb, 90), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert back.shape == rgb.shape and np.abs(back.astype(int) - rgb).mean() < 4
+    grey = rgb[:, :, 1].copy()
+    back = cv2.imdecode(np.frombuffer(R._jpeg(lambda: grey, 90), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert back.shape == grey.shape and np.abs(back.astype(int) - grey).mean() < 4
+    assert R.jpeg_size(R._jpeg(rgb[:, ::2], 80)) == (32, 48)  # a strided view is encoded too
+    for bad in (np.zeros((0, 0, 3), np.uint8), np.zeros((4, 4, 3), np.float32), np.zeros((4, 4, 4), np.uint8)):
+        with pytest.raises(ValueError, match="cannot JPEG-encode"):
+            R._jpeg(bad, 80)
