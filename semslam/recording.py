@@ -176,8 +176,8 @@ def _batcher_config() -> rr.ChunkBatcherConfig:
     return rr.ChunkBatcherConfig(flush_tick=tick, flush_num_bytes=size)
 
 
-#: masks' batch buffers kept for reuse
-_MAX_SLABS = 32
+#: masks' batch buffers kept for reuse, at most this many bytes of them
+_MAX_SLAB_BYTES = 128 << 20
 
 #: a batch is sent early once its masks and depth images hold this many bytes (30 frames of a
 #: 640x480 run with one detector hold about 20 MB)
@@ -439,9 +439,10 @@ class Recorder:
 
     @hookimpl
     def semslam_frame_read(self, frame) -> None:
-        """JPEG-encode the colour image on the reader thread, as the frame is read: the decoded
-        image is still in the cache, and the encoding overlaps earlier frames' processing
-        (7-Scenes, 100 frames: 1.45 ms of CPU per frame against 1.7 on the encoder thread)."""
+        """JPEG-encode the colour image (and convert the depth image) on the reader thread, as
+        the frame is read: the decoded image is still in the cache, and the encoding overlaps
+        earlier frames' processing (7-Scenes, 100 frames, OpenCV's encoder: 1.45 ms of CPU per
+        frame there against 1.7 on the encoder thread)."""
         cfg = self.cfg
         if cfg is None:
             return
@@ -548,8 +549,8 @@ class Recorder:
                 return pool[i]
         slab = np.empty(shape, dtype)
         pool.append(slab)
-        if len(pool) > _MAX_SLABS:
-            del pool[0]  # the oldest goes once rerun lets go of it
+        while len(pool) > 1 and sum(s.nbytes for s in pool) > _MAX_SLAB_BYTES:
+            del pool[0]  # the oldest: freed once rerun lets go of it
         return slab
 
     def _mask_row(self, path: str, at: tuple[int, float], img: Any, dtype: Any = None) -> None:

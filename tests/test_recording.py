@@ -95,3 +95,10 @@ def test_jpeg_encoding_round_trips_colour_and_grey_and_names_a_bad_image():
     for bad in (np.zeros((0, 0, 3), np.uint8), np.zeros((4, 4, 3), np.float32), np.zeros((4, 4, 4), np.uint8)):
         with pytest.raises(ValueError, match="cannot JPEG-encode"):
             R._jpeg(bad, 80)
+
+
+def test_the_batch_buffers_kept_for_reuse_are_bounded(tmp_path, monkeypatch):
+    monkeypatch.setattr(R, "_MAX_SLAB_BYTES", 1000)
+    rec = R.Recorder(tmp_path / "r.rrd")
+    held = [rec._slab((3, 10, 10), np.dtype(np.uint8)) for _ in range(5)]  # 300 bytes each, all in use
+    assert len(held) == 5 and sum(s.nbytes for s in rec._slabs) <= 1000 and rec._slabs[-1] is held[-1]
