@@ -252,7 +252,10 @@ class Pipeline:
                 ctx = FrameContext(run, frame, FrameLog(cfg.recording.enabled and i != warm, muted))
                 if i == warm:
                     # re-run the last frame of the earlier run so trackers and background models start warm
-                    self._process(frame, ctx, {}, warm_up=True)
+                    try:
+                        self._process(frame, ctx, {}, warm_up=True)
+                    except FrameError as e:  # its labels, say, turned bad since: start cold (not counted again)
+                        skip(i, e)
                     continue
                 timings = {"read": read_ms}
                 try:

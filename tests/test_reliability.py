@@ -96,6 +96,27 @@ def test_a_corrupt_label_image_skips_its_frame_when_a_stage_reads_it(tmp_path):
     assert s.metrics["frames"] == 6 and s.metrics["frames_skipped"] == 0
 
 
+def test_a_resumed_run_whose_warm_up_frame_turned_bad_starts_cold(tmp_path, caplog):
+    """A resumed run re-runs the earlier run's last frame to warm its stages up; when that frame
+    turned bad since (its labels, read by a stage), it is skipped like any bad frame (not
+    counted again), or stops the run naming the file with ``on_bad_frame: error``."""
+    from semslam.datasets.synthetic import SyntheticSequence
+    from semslam.datasets.tum_writer import export_tum
+
+    tum = export_tum(SyntheticSequence({"frames": 6, "width": 160, "height": 120, "seed": 2}), tmp_path / "tum")
+    cfg = dict(source=str(tum), detectors=["gt_labels"], odometry="ground_truth", writers=[], recording={"enabled": False})
+    for out in ("a", "b"):
+        assert runner.run(build_config(**cfg, out=tmp_path / out, source_options={"frames": 3})).metrics["frames"] == 3
+    (tum / "labels" / "0.066667.png").write_bytes(b"\x89PNG garbage")  # frame 2: the warm-up frame
+    with caplog.at_level("WARNING", logger="semslam.pipeline"):
+        s = runner.run(build_config(**cfg, out=tmp_path / "a"), resume=True)
+    assert s.metrics["frames"] == 6 and s.metrics["frames_skipped"] == 0
+    assert any("0.066667.png" in r.getMessage() for r in caplog.records)
+    with pytest.raises(Exception, match=r"labels/0\.066667\.png: cannot decode labels"):
+        runner.run(build_config(**cfg, out=tmp_path / "b", source_options={"on_bad_frame": "error"}), resume=True)
+    assert len(_lines(tmp_path / "b" / "trajectory.tum")) == 3  # what the first run computed is kept
+
+
 def test_frames_with_no_valid_depth_coast_on_the_motion_model(tmp_path, tiny_tum):
     for name in ("1.133333", "1.166667"):
         cv2.imwrite(str(tiny_tum / "depth" / f"{name}.png"), np.zeros((480, 640), np.uint16))
