@@ -101,7 +101,6 @@ def semslam_frame_read(frame: Frame) -> None:
     """
 
 
-
 @hookspec
 def semslam_segment(frame: Frame, ctx: FrameContext) -> list[Instance] | None:
     """Segment object instances in ``frame``.
