@@ -26,7 +26,7 @@ The per-frame images, masks, depth, camera poses, 2D points and line strips and 
 held and sent as column batches (``send_columns``), one per entity every
 ``recording.batch_frames`` frames (30, about a second of a 30 Hz camera; sooner once they hold
 ``MAX_HELD_BYTES``): a ``log`` call per item and frame cost the run's own thread 6.4 ms of a
-7-Scenes frame, the batches 1.1 ms. The colour image is JPEG-encoded, and the depth image
+7-Scenes frame, the batches about 1 ms. The colour image is JPEG-encoded, and the depth image
 converted, on the reader thread as the frame is read (``semslam_frame_read``); detectors' JPEG
 intermediates on a worker thread. Masks are copied into their batch's buffer as they come and
 go to Arrow from there. A live viewer sees these rows up to a batch late; a run that stops,
