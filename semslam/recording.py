@@ -336,10 +336,10 @@ class _Rows:
         self.slab: np.ndarray | None = None  # a batch's masks, copied into one buffer as they come
         self.in_slab = 0  # data[:in_slab] are slab[:in_slab]
 
-    def buffer(self) -> np.ndarray | list[Any]:
+    def buffer(self) -> np.ndarray | None:
         """The rows' images as one ``n x H x W`` buffer when they all went into the slab."""
         n = len(self.data)
-        return self.slab[:n] if self.slab is not None and n and self.in_slab == n else self.data
+        return self.slab[:n] if self.slab is not None and n and self.in_slab == n else None
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -362,6 +362,13 @@ _READ_JPEG = "_recording_jpeg"
 #: ... and of the depth image it converted there (millimetres at the depth pinhole's size, and the
 #: shape of the depth image it came from)
 _READ_DEPTH = "_recording_depth"
+
+
+def _read_ahead(frame, key: str, image: np.ndarray) -> Any:
+    """What ``semslam_frame_read`` left in ``frame.extras[key]`` (taken out), when it was made
+    from an image of ``image``'s shape (a stage that replaced the image gets None)."""
+    done = frame.extras.pop(key, None)
+    return done[0] if done is not None and done[1] == image.shape else None
 
 
 def _source_jpeg(frame) -> bytes | None:
@@ -473,12 +480,11 @@ class Recorder:
         self._row("transform", "world/camera", at, T)
         jpeg = _source_jpeg(f) if cfg.source_jpeg else None
         if jpeg is None:
-            done = f.extras.pop(_READ_JPEG, None)
-            jpeg = done[0] if done is not None and done[1] == f.rgb.shape else self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality)
-        self._row("jpeg", "world/camera/image/rgb", at, jpeg)
+            jpeg = _read_ahead(f, _READ_JPEG, f.rgb)
+        self._row("jpeg", "world/camera/image/rgb", at, jpeg if jpeg is not None else self._encoder.submit(_jpeg, f.rgb, cfg.jpeg_quality))
         if cfg.log_depth and f.index % cfg.depth_every == 0:
-            done = f.extras.pop(_READ_DEPTH, None)
-            self._row("depth", "world/camera/depth/image", at, done[0] if done is not None and done[1] == f.depth.shape else self._depth_row(f.depth))
+            mm = _read_ahead(f, _READ_DEPTH, f.depth)
+            self._row("depth", "world/camera/depth/image", at, mm if mm is not None else self._depth_row(f.depth))
         if cfg.log_masks:
             for m in result.masks:
                 self._mask_row(f"world/camera/image/dynamic/{m.detector}", at, m.mask, np.uint8)
@@ -598,7 +604,7 @@ class Recorder:
                 if not data:
                     continue
             buf = rows.buffer() if kind == "mask" else None
-            self._send_safely(path, frames, stamps, lambda kind=kind, data=data, buf=buf: _columns(kind, data, buf if isinstance(buf, np.ndarray) else None))
+            self._send_safely(path, frames, stamps, lambda kind=kind, data=data, buf=buf: _columns(kind, data, buf))
         self._frames_since_flush = 0
 
     def _encoded(self, path: str, frames: list[int], stamps: list[float], data: list[Any]) -> tuple[list[int], list[float], list[bytes]]:
@@ -639,11 +645,6 @@ class Recorder:
             self._mask_row(item.path, at, d["mask"], np.uint8)
         elif k == "segmentation":  # instance / class ids: a segmentation image like a mask, its dtype kept
             self._mask_row(item.path, at, d["ids"])
-            if d.get("classes"):  # what this frame's ids stand for (instance ids differ from frame to frame)
-                try:
-                    self.rec.log(self._p(item.path), _annotations(d["classes"]))
-                except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
-                    log.warning("cannot log the classes of %s: %s", item.path, e)
         elif k == "depth":
             self._row("depth", item.path, at, _depth_mm(d["depth"]))
         elif k == "transform":
@@ -665,14 +666,17 @@ class Recorder:
         images, masks, segmentations, depth images and transforms join the column batches
         (:meth:`_batched`) instead of a ``log`` call each."""
         for item in flog.items:
-            if at is not None and not item.static and self._batched(item, at):
-                continue
-            try:
-                self.rec.log(self._p(item.path), _archetype(item), static=item.static)
-                if item.kind == "segmentation" and item.data.get("classes"):
+            if at is None or item.static or not self._batched(item, at):
+                try:
+                    self.rec.log(self._p(item.path), _archetype(item), static=item.static)
+                except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
+                    log.warning("cannot log %s %s: %s", item.kind, item.path, e)
+                    continue
+            if item.kind == "segmentation" and item.data.get("classes"):  # what this frame's ids stand for (instance ids differ from frame to frame)
+                try:
                     self.rec.log(self._p(item.path), _annotations(item.data["classes"]), static=item.static)
-            except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
-                log.warning("cannot log %s %s: %s", item.kind, item.path, e)
+                except Exception as e:  # noqa: BLE001 - a bad log item must not end the run
+                    log.warning("cannot log the classes of %s: %s", item.path, e)
         flog.items.clear()
 
 
