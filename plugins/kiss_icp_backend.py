@@ -152,21 +152,45 @@ log = logging.getLogger(__name__)
 
 
 @njit(cache=True, nogil=True)
-def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax):
-    """Camera-frame points of the pixels on a ``stride`` grid with ``zmin < depth < zmax``
-    (compared in float32, like ``backproject``) whose distance from the camera lies in
-    ``(rmin, rmax)`` (kiss-icp's own range filter), in raster order."""
+def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax, tol):
+    """Camera-frame points, one per ``stride`` x ``stride`` block of pixels, in raster order.
+
+    A block gives a point when its centre pixel is static with ``zmin < depth < zmax``
+    (compared in float32, like ``backproject``); with ``tol`` 0 that pixel's point, otherwise the
+    centroid of the block's lifted static pixels whose depth lies within ``tol`` times the centre's
+    (the same surface: a block across a depth edge averages only its centre's side). The point is
+    kept when its distance from the camera lies in ``(rmin, rmax)`` (kiss-icp's own range filter).
+    """
     h, w = depth.shape
     out = np.empty((((h + stride - 1) // stride) * ((w + stride - 1) // stride), 3))
     n = 0
-    for v in range(0, h, stride):
-        for u in range(0, w, stride):
-            d = depth[v, u]
-            if not (d > zmin and d < zmax) or not mask[v, u]:  # NaN fails both tests
+    half = stride // 2 if tol > 0 else 0
+    for v0 in range(0, h, stride):
+        for u0 in range(0, w, stride):
+            vc = min(v0 + half, h - 1)
+            uc = min(u0 + half, w - 1)
+            d0 = depth[vc, uc]
+            if not (d0 > zmin and d0 < zmax) or not mask[vc, uc]:  # NaN fails both tests
                 continue
-            z = np.float64(d)
-            x = (u - cx) * z / fx
-            y = (v - cy) * z / fy
+            if tol > 0:
+                t = tol * np.float64(d0)
+                sx = sy = sz = 0.0
+                m = 0
+                for v in range(v0, min(v0 + stride, h)):
+                    for u in range(u0, min(u0 + stride, w)):
+                        d = depth[v, u]
+                        if not (d > zmin and d < zmax) or not mask[v, u] or abs(np.float64(d) - d0) > t:
+                            continue
+                        z = np.float64(d)
+                        sx += (u - cx) * z / fx
+                        sy += (v - cy) * z / fy
+                        sz += z
+                        m += 1
+                x, y, z = sx / m, sy / m, sz / m
+            else:
+                z = np.float64(d0)
+                x = (uc - cx) * z / fx
+                y = (vc - cy) * z / fy
             r = np.sqrt(x * x + y * y + z * z)
             if r < rmax and r > rmin:
                 out[n, 0] = x
@@ -177,7 +201,8 @@ def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax):
 
 
 class KissICPOptions(ComponentOptions):
-    stride: int = Field(4, ge=1)  # keep every n-th pixel in rows and columns of a 640 px wide image before lifting (4: 640x480 -> <= 19200 points); scaled with the width (320x240: 2)
+    stride: int = Field(4, ge=1)  # one point per n x n block of pixels of a 640 px wide image (4: 640x480 -> <= 19200 points); scaled with the width (320x240: 2)
+    block_tol: float = Field(0.05, ge=0)  # a block's point is the centroid of its pixels within this fraction of its centre pixel's depth (depth noise averaged out); 0: the centre pixel alone
     voxel_size: float = Field(0.04, gt=0)  # metres; kiss-icp map voxel (registration uses 1.5x, the map 0.5x of it)
     max_points_per_voxel: int = Field(1, ge=1)  # points kept per map voxel (indoor the map never leaves the range: more only slows ICP)
     min_range: float = Field(0.2, ge=0)  # metres; nearer depth is ignored
@@ -225,13 +250,14 @@ class KissICPOdometry:
         )
 
     def points(self, frame, static_mask) -> np.ndarray:
-        """Camera-frame points (N, 3) of the static, in-range pixels on the stride grid: the
-        points of ``backproject`` (depth within the range) that kiss-icp's preprocessing keeps
-        (distance within the range; no deskewing), lifted and filtered in one compiled pass."""
+        """Camera-frame points (N, 3), one per static, in-range block of ``stride`` x ``stride``
+        pixels (the block's centroid, ``block_tol``), with the range filter of kiss-icp's
+        preprocessing (distance within the range; no deskewing), lifted and filtered in one
+        compiled pass."""
         stride = max(1, round(self.cfg.stride * frame.depth.shape[1] / 640))  # the same point density at any image size
         k, c = frame.intrinsics, self.cfg
         mask = np.ones(frame.depth.shape, np.bool_) if static_mask is None else np.ascontiguousarray(static_mask, np.bool_)
-        return _lift_in_range(np.ascontiguousarray(frame.depth, np.float32), mask, stride, float(k.fx), float(k.fy), float(k.cx), float(k.cy), np.float32(c.min_range), np.float32(c.max_range), float(c.min_range), float(c.max_range))
+        return _lift_in_range(np.ascontiguousarray(frame.depth, np.float32), mask, stride, float(k.fx), float(k.fy), float(k.cx), float(k.cy), np.float32(c.min_range), np.float32(c.max_range), float(c.min_range), float(c.max_range), float(c.block_tol))
 
     @hookimpl
     def semslam_estimate_pose(self, frame, static_mask, ctx):

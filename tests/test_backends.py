@@ -71,15 +71,16 @@ def test_kiss_icp_adds_every_nth_registered_frame_to_its_map(seven_scenes):
 
 
 def test_kiss_icp_points_are_kiss_icps_preprocessed_backprojection(seven_scenes):
-    """The one-pass lifting gives what kiss-icp's own preprocessing of the backprojected
-    points gives (depth and distance within the range), in the same order."""
+    """With ``block_tol`` 0 (one pixel per block) the one-pass lifting gives what kiss-icp's own
+    preprocessing of the backprojected points gives (depth and distance within the range), in the
+    same order."""
     from kiss_icp.kiss_icp import KissICP
 
     from semslam.datasets.tum import TumSequence
     from semslam.geometry import backproject
     from semslam_plugins.kiss_icp_backend import KissICPOdometry
 
-    od = KissICPOdometry({"max_range": 2.5, "min_range": 0.6})  # both limits cut real pixels here
+    od = KissICPOdometry({"max_range": 2.5, "min_range": 0.6, "block_tol": 0})  # both limits cut real pixels here
     pre = KissICP(od.kiss_config()).preprocessor
     rng = np.random.default_rng(0)
     for i in (0, 40):
@@ -91,6 +92,42 @@ def test_kiss_icp_points_are_kiss_icps_preprocessed_backprojection(seven_scenes)
         got = od.points(f, mask)
         assert 1000 < len(got) < len(pts)  # the distance limit drops points the depth limit keeps
         np.testing.assert_array_equal(got, want)
+
+
+def _plane_frame(depth):
+    from types import SimpleNamespace
+
+    from semslam.types import Intrinsics
+
+    h, w = depth.shape
+    return SimpleNamespace(depth=depth.astype(np.float32), intrinsics=Intrinsics(2.0 * w, 2.0 * w, w / 2 - 0.5, h / 2 - 0.5, w, h))
+
+
+def test_kiss_icp_block_points_average_the_depth_noise_of_one_surface():
+    """A block's point is the centroid of its pixels on the centre pixel's surface: on a noisy
+    plane it scatters about a quarter as much as one pixel does (4 x 4 blocks); across a depth edge
+    no point lands between the two surfaces; dynamic pixels take no part."""
+    from semslam_plugins.kiss_icp_backend import KissICPOdometry
+
+    rng = np.random.default_rng(3)
+    h, w = 96, 128
+    noisy = 2.0 + 0.02 * rng.standard_normal((h, w))
+    static = np.ones((h, w), bool)
+    one = KissICPOdometry({"block_tol": 0, "stride": 20}).points(_plane_frame(noisy), static)  # stride scales with the width: 20 * 128 / 640 = 4
+    avg = KissICPOdometry({"stride": 20}).points(_plane_frame(noisy), static)
+    assert len(one) == len(avg) == (h // 4) * (w // 4)
+    assert 0.017 < one[:, 2].std() < 0.023 and avg[:, 2].std() < 0.35 * one[:, 2].std()
+    assert abs(avg[:, 2].mean() - 2.0) < 0.002
+
+    step = np.where(np.arange(w)[None, :] < 62, 1.0, 3.0) * np.ones((h, 1))  # the edge runs through blocks
+    pts = KissICPOdometry({"stride": 20}).points(_plane_frame(step), static)
+    assert np.all(np.isclose(pts[:, 2], 1.0) | np.isclose(pts[:, 2], 3.0)), np.unique(pts[:, 2])
+    flat = np.full((h, w), 2.0)
+    moving = np.zeros((h, w), bool)
+    moving[1::2, 1::2] = True  # not the blocks' centre pixels (2, 2) + 4k
+    flat[moving] = 2.05  # within the tolerance of 2 m, but dynamic
+    pts = KissICPOdometry({"stride": 20}).points(_plane_frame(flat), ~moving)
+    assert len(pts) == (h // 4) * (w // 4) and np.all(pts[:, 2] == 2.0)
 
 
 def test_keyframe_graph_on_real_frames_and_its_recording(tmp_path, seven_scenes):
