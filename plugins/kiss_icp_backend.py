@@ -1,11 +1,50 @@
 """KISS-ICP backend: point-to-point ICP of the static depth points against a local voxel map.
 
 KISS-ICP (Vizzo et al., RA-L 2023) is LiDAR odometry; here every depth frame
-is lifted to a camera-frame point cloud (static pixels only, subsampled on a
-pixel grid) and registered with kiss-icp's own Python pipeline
+is lifted to a camera-frame point cloud (static pixels only, one point per
+block of pixels) and registered with kiss-icp's own Python pipeline
 (:class:`kiss_icp.kiss_icp.KissICP`), configured in code for indoor depth:
 no deskewing (a depth image is a global-shutter snapshot), a short range
 window, centimetre voxels and a small initial correspondence threshold.
+
+A block's point is the centroid of its static pixels on the surface of its
+centre pixel (depth within ``block_tol``, 5 %, of the centre's), so the
+depth noise of the 16 pixels of a 4x4 block is averaged before ICP; a block
+across a depth edge averages only its centre's side. Depth noise grows with
+the square of the distance (Kinect: about 1 cm at 2.5 m, 6 cm at 6 m), and
+point-to-point ICP weighs every point alike: in the deep synthetic rooms one
+pixel per block left kiss-icp at 1.3–1.9 cm where the same rooms' depth
+without noise gave 0.5–0.7 cm. ATE in cm, the other options at their
+defaults (``python benchmarks/bench_backends.py``, the loop also with
+``--loop-size 640x480``; the synthetic sequences with ``oracle`` masks, 60
+frames of the default sequence and 90 of seeds 11 and 13; the close
+composite as in the ``convergence`` table below, ``--people 6
+--mover-distance 0.6,1.2``):
+
+==============================  ===========  ==============  ===========  ===========  ===========
+``block_tol``                   0 (a pixel)  0.05 (default)  0.03         0.10         Open3D
+==============================  ===========  ==============  ===========  ===========  ===========
+7-Scenes                        0.98         0.98            1.02         1.07         0.71
+default synthetic               1.85         0.83            0.86         0.92         0.20
+synthetic seed 11 / 13          1.32 / 1.38  0.49 / 0.54     0.56 / 0.50  0.55 / 0.56  0.29 / 0.20
+synthetic loop 640x480          1.38         0.53            -            -            0.31
+close composite none / oracle   12.5 / 1.15  8.7 / 1.13      -            -            0.98 / 0.81
+close composite lk_vibe         1.45         1.52            -            -            0.75
+==============================  ===========  ==============  ===========  ===========  ===========
+
+7-Scenes' real depth gains nothing measurable; it also costs no time (the
+lifting stays one compiled pass, and ICP converges in fewer iterations on the
+smoother points: 14 ms of CPU per frame on seed 11 against 18). Larger blocks
+(``stride`` 8) leave too few points (default synthetic 2.2 cm, the loop 2.9),
+smaller ones (``stride`` 2, more points) average too little (1.2 / 0.9 cm), and
+overlapping 8x8 windows on the 4x4 grid gain nothing consistent. Weighting the
+registered subset towards near points instead (one pixel per block, sampled in
+proportion to 1/sqrt(sigma) or 1/sigma of the noise model) made every synthetic
+sequence worse (default 1.9 / 4.8 cm): the far walls are noisy, but they are
+what constrains the pose in a deep room.
+
+The sweeps below were measured before the block centroids, with one pixel per
+block (``block_tol`` 0); the options they chose are kept.
 
 KISS-ICP's defaults are tuned for 100 m LiDAR scans (voxels of a hundredth
 of the range, a 2 m initial threshold, 0.1 m minimum motion, 20 points per
@@ -133,7 +172,12 @@ RGB-D odometry instead (an experiment, not kept: tiles' plane normals, area-weig
 0.06 / 0.12 / 0.2, which flagged 5 / 11 / 26 of the 60 frames) held the APE near 1 cm to frame
 20, but the ATE only went 1.85 → 1.76 / 1.53 / 2.21 cm: from frame 20 on, with the eigenvalue
 at 0.18–0.27 as on 7-Scenes, the APE still grows by about 5 cm, so the opening frames are only
-part of the gap in these deep (4–8 m) rooms.
+part of the gap in these deep (4–8 m) rooms. That was with one pixel per block; with the block
+centroids the later drift is what the depth noise made it, and the opening no longer matters:
+giving kiss-icp the true steps of the first 15 frames leaves the default synthetic ATE at 0.73 cm
+(0.83 without; 0.99 against 0.93 on the 120 frames of ``semslam run -o kiss_icp``, ``lk_vibe``).
+What remains of the gap to Open3D there was not traced further (Open3D's odometry adds a
+photometric term to a point-to-plane one; kiss-icp is point-to-point).
 """
 
 from __future__ import annotations
