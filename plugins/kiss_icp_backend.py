@@ -44,7 +44,26 @@ sequence worse (default 1.9 / 4.8 cm): the far walls are noisy, but they are
 what constrains the pose in a deep room.
 
 The sweeps below were measured before the block centroids, with one pixel per
-block (``block_tol`` 0); the options they chose are kept.
+block (``block_tol`` 0). With the centroids, one option changed at a time from
+the defaults (ATE cm; the scenes above, the close composite with ``oracle``;
+backend CPU ms per frame on seed 11):
+
+==========================  =========  ========  ========  ====  =========  ======
+option                      synthetic  seed 11   7-Scenes  loop  composite  CPU ms
+==========================  =========  ========  ========  ====  =========  ======
+defaults                    0.83       0.49      0.98      0.53  1.13       14
+``convergence`` 1e-4        0.83       0.51      1.03      0.54  1.17       24
+``convergence`` 1e-3        1.46       0.49      1.05      0.49  1.16       11
+``max_source_points`` 2500  0.73       0.49      1.01      0.52  1.15       18
+``voxel_size`` 0.035        0.81       0.46      1.03      0.65  1.21       14
+``map_every`` 3             0.82       0.60      1.02      0.62  1.17       14
+``initial_threshold`` 0.03  0.86       0.52      1.04      0.52  1.13       14
+``min_motion_th`` 0.002     0.83       0.49      1.00      0.52  1.13       15
+``max_iterations`` 40       0.83       0.49      0.98      0.53  1.17       14
+==========================  =========  ========  ========  ====  =========  ======
+
+No change is better on every scene, so the options the earlier sweeps chose
+are kept.
 
 KISS-ICP's defaults are tuned for 100 m LiDAR scans (voxels of a hundredth
 of the range, a 2 m initial threshold, 0.1 m minimum motion, 20 points per
