@@ -8,6 +8,8 @@ Scenes:
   for any other detector (``movers-lk_vibe``); ``--people`` and ``--mover-distance`` set how
   many people walk and how near
 * ``loop``           a synthetic room sequence whose camera returns to its start (detector ``oracle``)
+* ``synthetic``      the default synthetic sequence (``synthetic-S``: seed S; detector ``oracle``,
+  ``--synthetic-frames`` frames at 640x480)
 
 Backends: ``open3d`` (frame-to-keyframe, its default), ``open3d-f2f``
 (``open3d`` in frame-to-frame mode), ``kiss_icp``, ``keyframe_graph``. Every
@@ -18,19 +20,22 @@ stage's mean wall time per frame and ``backend fps`` its inverse; ``cpu ms``
 is the process CPU time spent in the backend per frame (all threads), a
 figure that a machine shared with other work disturbs less.
 
-``--tune`` instead runs ``kiss_icp`` alone on 7-Scenes with one option changed
+``--set BACKEND.OPTION=VALUE`` (repeatable) changes a backend's option for every scene
+(``--set kiss_icp.block_tol=0``); ``--tune`` instead runs ``kiss_icp`` alone on 7-Scenes with one option changed
 at a time from its defaults (the table in ``plugins/kiss_icp_backend.py``).
 
 Examples::
 
     python benchmarks/bench_backends.py
     python benchmarks/bench_backends.py --scenes 7scenes,loop --backends kiss_icp,keyframe_graph
+    python benchmarks/bench_backends.py --scenes synthetic,synthetic-11 --backends kiss_icp --set kiss_icp.block_tol=0
     python benchmarks/bench_backends.py --tune
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -74,7 +79,7 @@ TUNE = [
 ]
 
 
-def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, int], movers: dict | None = None) -> tuple[CachedSource, str]:
+def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, int], movers: dict | None = None, synthetic_frames: int = 60) -> tuple[CachedSource, str]:
     from semslam.compare import CachedSource  # frames read once, every run gets its own copy
     from semslam.config import SourceOptions, SyntheticOptions
 
@@ -92,8 +97,11 @@ def load_scene(name: str, frames: int, loop_frames: int, loop_size: tuple[int, i
         w, h = loop_size
         opts = SyntheticOptions(seed=2, frames=loop_frames, width=w, height=h, people=1, loop=True)
         detector = "oracle"
+    elif name == "synthetic" or (name.startswith("synthetic-") and name[10:].isdigit()):
+        opts = SyntheticOptions(seed=int(name[10:] or 0), frames=synthetic_frames)
+        detector = "oracle"
     else:
-        raise SystemExit(f"unknown scene {name!r}; scenes: 7scenes, movers-none, movers-oracle, loop")
+        raise SystemExit(f"unknown scene {name!r}; scenes: 7scenes, movers-none, movers-oracle, movers-DETECTOR, loop, synthetic, synthetic-SEED")
     seq = SyntheticSequence(opts)
     return CachedSource.read(seq), detector
 
@@ -151,6 +159,22 @@ def end_point_error(out_dir: Path, source: CachedSource) -> float:
     return float(np.linalg.norm(rel_est[:3, 3] - rel_gt[:3, 3]))
 
 
+def parse_sets(items: list[str]) -> dict[str, dict]:
+    """``["kiss_icp.block_tol=0", ...]`` as ``{"kiss_icp": {"block_tol": 0}}`` (values read as JSON where they parse)."""
+    out: dict[str, dict] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        backend, dot, option = key.partition(".")
+        if not (sep and dot and backend and option):
+            raise SystemExit(f"--set {item!r}: expected BACKEND.OPTION=VALUE, e.g. kiss_icp.block_tol=0")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        out.setdefault(backend, {})[option] = parsed
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="7scenes,movers-none,movers-oracle,loop")
@@ -161,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--people", type=int, default=2, help="people composited into the movers-* scenes")
     ap.add_argument("--mover-distance", default=None, help="NEAR,FAR metres from the camera the movers-* people walk at (default: where the view meets the floor)")
     ap.add_argument("--movers-seed", type=int, default=1, help="seed of the movers-* compositing")
+    ap.add_argument("--synthetic-frames", type=int, default=60, help="frames of the synthetic and synthetic-SEED scenes")
+    ap.add_argument("--set", action="append", default=[], metavar="BACKEND.OPTION=VALUE", help="a backend option for every scene (VALUE as JSON, else a string); repeatable")
     ap.add_argument("--tune", action="store_true", help="kiss_icp option sweep on 7-Scenes instead")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
@@ -183,15 +209,16 @@ def main(argv: list[str] | None = None) -> int:
         print()
         print(markdown_table(rows, header))
         return 0
+    overrides = parse_sets(a.set)
     w, h = (int(x) for x in a.loop_size.lower().split("x"))
     movers = {"people": a.people, "seed": a.movers_seed}
     if a.mover_distance:
         movers["mover_distance"] = tuple(float(v) for v in a.mover_distance.split(","))
     for scene in a.scenes.split(","):
-        src, det = load_scene(scene.strip(), a.frames, a.loop_frames, (w, h), movers)
+        src, det = load_scene(scene.strip(), a.frames, a.loop_frames, (w, h), movers, a.synthetic_frames)
         for b in a.backends.split(","):
             odometry, opts = BACKENDS[b.strip()]
-            opts = {**SCENE_OPTIONS.get(scene.strip(), {}).get(odometry, {}), **opts}
+            opts = {**SCENE_OPTIONS.get(scene.strip(), {}).get(odometry, {}), **opts, **overrides.get(odometry, {})}
             r = run_backend(src, det, odometry, opts)
             rows.append([f"{scene} ({det})", b, f"{r['ate_cm']:.2f}", f"{r['rpe_cm']:.2f}", f"{r['rpe_deg']:.2f}", f"{r['end_cm']:.1f}", f"{r['backend_ms']:.1f}", f"{r['backend_cpu_ms']:.1f}", f"{r['backend_fps']:.0f}", str(r["fails"]), str(r["loops"])])
             print(markdown_table(rows[-1:], header).splitlines()[-1], flush=True)

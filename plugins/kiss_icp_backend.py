@@ -15,11 +15,13 @@ the square of the distance (Kinect: about 1 cm at 2.5 m, 6 cm at 6 m), and
 point-to-point ICP weighs every point alike: in the deep synthetic rooms one
 pixel per block left kiss-icp at 1.3–1.9 cm where the same rooms' depth
 without noise gave 0.5–0.7 cm. ATE in cm, the other options at their
-defaults (``python benchmarks/bench_backends.py``, the loop also with
-``--loop-size 640x480``; the synthetic sequences with ``oracle`` masks, 60
-frames of the default sequence and 90 of seeds 11 and 13; the close
-composite as in the ``convergence`` table below, ``--people 6
---mover-distance 0.6,1.2``):
+defaults (``python benchmarks/bench_backends.py --scenes 7scenes,synthetic``,
+with ``--set kiss_icp.block_tol=T`` for the other columns; the synthetic sequences with ``oracle``
+masks, 60 frames of the default sequence and 90 of seeds 11 and 13
+(``--scenes synthetic-11,synthetic-13 --synthetic-frames 90``); the loop
+``--scenes loop --loop-size 640x480``; the close composite as in the
+``convergence`` table below, ``--scenes movers-none,movers-oracle,movers-lk_vibe
+--people 6 --mover-distance 0.6,1.2``):
 
 ==============================  ===========  ==============  ===========  ===========  ===========
 ``block_tol``                   0 (a pixel)  0.05 (default)  0.03         0.10         Open3D
@@ -45,8 +47,8 @@ what constrains the pose in a deep room.
 
 The sweeps below were measured before the block centroids, with one pixel per
 block (``block_tol`` 0). With the centroids, one option changed at a time from
-the defaults (ATE cm; the scenes above, the close composite with ``oracle``;
-backend CPU ms per frame on seed 11):
+the defaults (``--set kiss_icp.OPTION=VALUE``; ATE cm; the scenes above, the
+close composite with ``oracle``; backend CPU ms per frame on seed 11):
 
 ==========================  =========  ========  ========  ====  =========  ======
 option                      synthetic  seed 11   7-Scenes  loop  composite  CPU ms
