@@ -34,9 +34,10 @@ close composite none / oracle   12.5 / 1.15  8.7 / 1.13      -            -     
 close composite lk_vibe         1.45         1.52            -            -            0.75
 ==============================  ===========  ==============  ===========  ===========  ===========
 
-7-Scenes' real depth gains nothing measurable; it also costs no time (the
-lifting stays one compiled pass, and ICP converges in fewer iterations on the
-smoother points: 14 ms of CPU per frame on seed 11 against 18). Larger blocks
+7-Scenes' real depth gains nothing measurable. The lifting reads every pixel
+now, not one in 16 (1.3 ms per 640x480 frame instead of 0.16), but ICP
+converges in fewer iterations on the smoother points: the backend takes 14 ms
+of CPU per frame on seed 11 against 18, and 13.7 on 7-Scenes against 14.6. Larger blocks
 (``stride`` 8) leave too few points (default synthetic 2.2 cm, the loop 2.9),
 smaller ones (``stride`` 2, more points) average too little (1.2 / 0.9 cm), and
 overlapping 8x8 windows on the 4x4 grid gain nothing consistent. Weighting the
@@ -238,20 +239,20 @@ def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax, 
             if not (d0 > zmin and d0 < zmax) or not mask[vc, uc]:  # NaN fails both tests
                 continue
             if tol > 0:
-                t = tol * np.float64(d0)
-                sx = sy = sz = 0.0
+                lo, hi = d0 - tol * d0, d0 + tol * d0
+                su = sv = sz = 0.0
                 m = 0
                 for v in range(v0, min(v0 + stride, h)):
                     for u in range(u0, min(u0 + stride, w)):
                         d = depth[v, u]
-                        if not (d > zmin and d < zmax) or not mask[v, u] or abs(np.float64(d) - d0) > t:
-                            continue
-                        z = np.float64(d)
-                        sx += (u - cx) * z / fx
-                        sy += (v - cy) * z / fy
-                        sz += z
-                        m += 1
-                x, y, z = sx / m, sy / m, sz / m
+                        if d >= lo and d <= hi and d > zmin and d < zmax and mask[v, u]:
+                            su += u * d
+                            sv += v * d
+                            sz += d
+                            m += 1
+                z = sz / m
+                x = (su / m - cx * z) / fx  # the mean of (u - cx) z / fx over the block's pixels
+                y = (sv / m - cy * z) / fy
             else:
                 z = np.float64(d0)
                 x = (uc - cx) * z / fx
