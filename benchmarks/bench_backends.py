@@ -21,8 +21,9 @@ is the process CPU time spent in the backend per frame (all threads), a
 figure that a machine shared with other work disturbs less.
 
 ``--set BACKEND.OPTION=VALUE`` (repeatable) changes a backend's option for every scene
-(``--set kiss_icp.block_tol=0``); ``--tune`` instead runs ``kiss_icp`` alone on 7-Scenes with one option changed
-at a time from its defaults (the table in ``plugins/kiss_icp_backend.py``).
+(``--set kiss_icp.block_tol=0``); ``--tune`` instead runs ``kiss_icp`` alone on 7-Scenes with one
+option changed at a time from its defaults (``--set`` applies beneath each change; the first table
+in ``plugins/kiss_icp_backend.py`` was taken this way with the defaults of its time).
 
 Examples::
 
@@ -198,18 +199,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {os.cpu_count()} cores, load average {load:.1f} at start")
     header = ["scene", "backend", "ATE cm", "RPE cm/s", "RPE deg/s", "end-point cm", "backend ms", "cpu ms", "backend fps", "fails", "loops"]
     rows = []
+    overrides = parse_sets(a.set)
     if a.tune:
         src, det = load_scene("7scenes", a.frames, 0, (0, 0))
         for label, opts in TUNE:
             t = time.perf_counter()
-            r = run_backend(src, det, "kiss_icp", opts)
+            r = run_backend(src, det, "kiss_icp", {**overrides.get("kiss_icp", {}), **opts})
             rows.append(["7scenes", f"kiss_icp {label}", f"{r['ate_cm']:.2f}", f"{r['rpe_cm']:.2f}", f"{r['rpe_deg']:.2f}", f"{r['end_cm']:.1f}", f"{r['backend_ms']:.1f}", f"{r['backend_cpu_ms']:.1f}", f"{r['backend_fps']:.0f}", str(r["fails"]), ""])
             logging.getLogger("bench").info("%s: %.1f s", label, time.perf_counter() - t)
             print(markdown_table(rows[-1:], header).splitlines()[-1], flush=True)
         print()
         print(markdown_table(rows, header))
         return 0
-    overrides = parse_sets(a.set)
     w, h = (int(x) for x in a.loop_size.lower().split("x"))
     movers = {"people": a.people, "seed": a.movers_seed}
     if a.mover_distance:

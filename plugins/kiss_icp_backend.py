@@ -73,7 +73,7 @@ of the range, a 2 m initial threshold, 0.1 m minimum motion, 20 points per
 voxel, deskewing) and drift badly on RGB-D. The defaults below were chosen by
 measurement: ATE / RPE on the 100 frames of the shared 7-Scenes excerpt
 (640x480, detector ``none``), changing one option at a time from the
-defaults (``python benchmarks/bench_backends.py --tune``; ms is the backend's
+defaults (``python benchmarks/bench_backends.py --tune``, with the defaults of the time; ms is the backend's
 wall time per frame on a 2-core machine shared with other jobs, load ~20, so
 only the ratios mean much):
 
