@@ -200,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     header = ["scene", "backend", "ATE cm", "RPE cm/s", "RPE deg/s", "end-point cm", "backend ms", "cpu ms", "backend fps", "fails", "loops"]
     rows = []
     overrides = parse_sets(a.set)
+    names = sorted({odometry for odometry, _ in BACKENDS.values()})
+    unknown = sorted(set(overrides) - set(names))
+    if unknown:
+        raise SystemExit(f"--set {unknown[0]}.…: no such backend; --set takes the odometry components' names: {', '.join(names)}")
     if a.tune:
         src, det = load_scene("7scenes", a.frames, 0, (0, 0))
         for label, opts in TUNE:
