@@ -64,9 +64,11 @@ SETS = {
     "evaluation": BenchSet("evaluation", TUNING_KINDS + EVALUATION_KINDS, ("synthetic", "7scenes_100-199", "7scenes_400-499"), 1000, EVALUATION_SEEDS),
 }
 
-DEFAULT_DETECTORS = "none,oracle,lk_vibe,depth_check,dsslam,yolact,lk_vibe+yolact"
+DEFAULT_DETECTORS = "none,oracle,lk_vibe,lk_vibe_rgbd,depth_check,dsslam,yolact,lk_vibe_rgbd+yolact"
 DEFAULT_ODOMETRY = "open3d,kiss_icp,keyframe_graph"
 NONE_FACTOR, NONE_SLACK_M, ORB_ORACLE_FACTOR = 1.1, 0.001, 1.5
+#: the label suffix of a detector set run with the mask guard off (``--guard both``)
+UNGUARDED = " (unguarded)"
 
 
 def default_odometry() -> str:
@@ -134,21 +136,34 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
         print(f"# {bset.name} {tag} ({k + 1}/{len(seqs)}): {len(det_sets)} detector sets × {len(odometry)} backends × {a.repeat} runs", file=sys.stderr, flush=True)
         t = time.perf_counter()
         name = f"{'*' if kind in EVALUATION_KINDS else ''}{kind}"
+        folder = a.out / bset.name / kind / label.replace("/", "_")
+        runs_of: dict[str, list[dict]] = {}
+        labels = list(det_sets)
         try:
-            res = compare(["synthetic"], det_sets, odometry, a.out / bset.name / kind / label.replace("/", "_"), frames=a.frames, repeat=a.repeat, writers=[], record=False, synthetic=opts)
+            if a.guard != "off":
+                res = compare(["synthetic"], det_sets, odometry, folder, frames=a.frames, repeat=a.repeat, writers=[], record=False, synthetic=opts)
+                runs_of.update({d: [r for r in res.rows if r["detectors"] == d] for d in det_sets})
+            if a.guard != "on":  # the same detector sets with the mask guard off (none and oracle: the guard never acts on them)
+                plain = [d for d in det_sets if d not in ("none", "oracle")] if a.guard == "both" else det_sets
+                if plain:
+                    res = compare(["synthetic"], plain, odometry, folder / "unguarded", frames=a.frames, repeat=a.repeat, writers=[], record=False, synthetic=opts, guard={"enabled": False})
+                    suffix = UNGUARDED if a.guard == "both" else ""
+                    runs_of.update({d + suffix: [r for r in res.rows if r["detectors"] == d] for d in plain})
+                    if a.guard == "both":
+                        labels += [d + UNGUARDED for d in plain]
         except SemslamError as e:
             rows.append([name, label, "–", "–", *(f"error: {e}" for _ in odometry), ""])
             continue
         ate: dict[tuple[str, str], float | None] = {}
         f1: dict[str, float | None] = {}
-        for d in det_sets:
-            runs = [r for r in res.rows if r["detectors"] == d]
+        for d in labels:
+            runs = runs_of[d]
             f1[d] = _median([r["mask_f1"] for r in runs if r["status"] == "ok"])
             for o in odometry:
                 ate[d, o] = _median([r["ate_rmse_m"] for r in runs if r["odometry"] == o and r["status"] == "ok"])
         none = {o: ate.get(("none", o)) for o in odometry}
         oracle = {o: ate.get(("oracle", o)) for o in odometry}
-        for d in det_sets:
+        for d in labels:
             mine = {o: ate[d, o] for o in odometry}
             fl = flags_for(mine, none, oracle, d)
             if d != "none":
@@ -178,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", type=parse_size, default=(640, 480), help="synthetic rooms' image size WxH (default 640x480)")
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding the real static backgrounds")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "semslam-bench-rejection", help="comparison folders, one per sequence")
+    ap.add_argument("--guard", choices=("on", "off", "both"), default="on", help="the mask guard (semslam.guard) on, off, or both (each detector set also unguarded; default on)")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")

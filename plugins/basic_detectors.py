@@ -22,9 +22,13 @@ class NoneDetector:
 
 
 class OracleDetector:
-    """The ground-truth dynamic mask the source provides (synthetic, or a TUM folder's masks/)."""
+    """The ground-truth dynamic mask the source provides (synthetic, or a TUM folder's masks/).
+
+    ``exact_mask``: the mask guard (:mod:`semslam.guard`) does not check it when it is the only
+    detector (with ``none``): it is the reference the guard's decisions are measured against."""
 
     name = "oracle"
+    exact_mask = True
 
     def __init__(self, options: dict) -> None:
         validate_options(NoOptions, options, self.name)

@@ -10,14 +10,19 @@ are then grown into whole regions over the depth image.
 
 Here, per frame:
 
-1. the current pose is predicted from the previous frames' estimates
-   (``ctx.run.trajectory``): by a rough relative pose from LK tracks and PnP on
-   the previous frame's depth, or by the constant-velocity model of the last two
-   poses (also the fallback);
-2. keyframes (depth sampled on a grid, lifted to the world with the pose the
-   backend estimated for them; the current pose is not known until after the
-   detectors run, so a frame becomes a keyframe one frame later) are kept, at
-   most ``keyframes`` of them, a new one when the camera moved or turned enough;
+1. the poses: with ``pose_prior: motion`` (the default) the current frame's and the
+   keyframes' poses are the pipeline's mask-blind camera motion
+   (``ctx.run.motion_trajectory``, :mod:`semslam.motion`, estimated before any detector
+   and never shaped by a mask), so a bad mask cannot give a bad pose that gives a worse
+   mask. With the guard switched off there is no such motion and the check falls back to
+   ``pnp``: the pose is predicted from the masked odometry's estimates
+   (``ctx.run.trajectory``) by a rough relative pose from LK tracks and PnP on the previous
+   frame's depth, or by the constant-velocity model of its last two poses
+   (``constant_velocity``, also the fallback);
+2. keyframes (depth sampled on a grid, lifted to the world with the pose of the same
+   source; a frame becomes a keyframe one frame later, once its pose is known whatever
+   the source) are kept, at most ``keyframes`` of them, a new one when the camera moved or
+   turned enough;
 3. every keyframe point is projected into the current frame (vectorised), and
    flagged when ``z_proj`` exceeds the *largest* measured depth in a small window
    around its projection by more than τ — so a static point projected next to a
@@ -59,7 +64,7 @@ class DepthCheckConfig(ComponentOptions):
     depth_threshold_m: float = Field(0.4, gt=0)  # τ: projected minus measured depth (DynaSLAM paper 0.4, code 0.6)
     max_parallax_deg: float = Field(30.0, gt=0, le=180)
     window_px: int = Field(2, ge=0)  # measured depth = max over a (2w+1)² window around the projection
-    pose_prior: str = Field("pnp", pattern="^(pnp|constant_velocity)$")  # how the current pose is predicted
+    pose_prior: str = Field("motion", pattern="^(motion|pnp|constant_velocity)$")  # where the poses come from: the mask-blind motion, or predicted from the odometry's (pnp, constant_velocity)
     pnp_corners: int = Field(400, ge=20)
     pnp_min_inliers: int = Field(30, ge=6)
     pnp_reproj_px: float = Field(2.0, gt=0)
@@ -243,19 +248,27 @@ class DepthCheckDetector:
 
     # -- pose prediction ----------------------------------------------------------------------
 
+    def _uses_motion(self, run) -> bool:
+        return self.cfg.pose_prior == "motion" and bool(getattr(run, "motion_trajectory", None))
+
     def _pose_of(self, run, stamp: float) -> np.ndarray | None:
-        for p in reversed(run.trajectory[-3:]):
+        traj = run.motion_trajectory if self._uses_motion(run) else run.trajectory
+        for p in reversed(traj[-3:]):
             if abs(p.timestamp - stamp) < 1e-9:
                 return p.pose
         return None
 
     def predict_pose(self, frame: Frame, run) -> tuple[np.ndarray | None, str]:
+        if self._uses_motion(run):
+            cur = run.motion_trajectory[-1]
+            if abs(cur.timestamp - frame.timestamp) < 1e-9:
+                return cur.pose, "motion"
         traj = run.trajectory
         if not traj:
             return None, "none"
         last = traj[-1].pose
         cv = last @ (np.linalg.inv(traj[-2].pose) @ last) if len(traj) >= 2 else last
-        if self.cfg.pose_prior == "pnp" and self._prev is not None and abs(self._prev[0] - traj[-1].timestamp) < 1e-9:
+        if self.cfg.pose_prior != "constant_velocity" and self._prev is not None and abs(self._prev[0] - traj[-1].timestamp) < 1e-9:
             T = self._pnp(self._prev[1], self._prev[2], frame.gray, frame.intrinsics)
             if T is not None:
                 return last @ T, "pnp"

@@ -119,6 +119,35 @@ class FusionOptions(_Model):
     confirm_overlap: float = Field(0.2, ge=0.0, le=1.0)  # a detector's candidate region joins the fused mask when this fraction of it is in another detector's mask
 
 
+class GuardOptions(_Model):
+    """The mask guard between the fuser and the odometry (:mod:`semslam.guard`): every mask is
+    checked against the camera motion estimated without it (:mod:`semslam.motion`)."""
+
+    enabled: bool = True  # check every frame's mask (false: the fused mask goes to the odometry as it is)
+    scale: float = Field(0.5, gt=0, le=1)  # work at this fraction of the input size
+    max_tracks: int = Field(300, ge=20)  # LK tracks followed from frame to frame
+    inlier_px: float = Field(1.0, gt=0)  # a track is on the frame-to-frame camera motion within this reprojection error (processing px) ...
+    inlier_abs_m: float = Field(0.03, ge=0)  # ... and within abs + rel * depth in 3D where both frames have depth
+    inlier_rel: float = Field(0.03, ge=0)
+    iterations: int = Field(200, ge=10)  # RANSAC hypotheses (3-point Kabsch)
+    baseline: int = Field(5, ge=1)  # ... and on the motion over up to this many frames (a slow mover's drift adds up) ...
+    baseline_px: float = Field(1.5, gt=0)  # ... within this reprojection error (processing px)
+    min_inliers: int = Field(12, ge=4)  # fewer supporting tracks: the motion is unknown, the mask goes unchecked by tracks
+    step_abs_m: float = Field(0.03, ge=0)  # segments break at depth steps above abs + rel * depth
+    step_rel: float = Field(0.03, ge=0)
+    structure_fraction: float = Field(0.3, gt=0, le=1)  # segments larger than this share of the image are structure: never filled
+    fill: float = Field(0.3, ge=0, le=1)  # a segment the mask covers this much of is dynamic as a whole (unless its tracks say static)
+    min_moving_tracks: int = Field(2, ge=1)  # tracks off the camera motion that make a touched segment dynamic ...
+    moving_share: float = Field(0.5, ge=0, le=1)  # ... when they are at least this share of its tracks
+    static_tracks: int = Field(4, ge=1)  # a segment with this many tracks ...
+    static_share: float = Field(0.85, ge=0, le=1)  # ... this share on the camera motion is static: its mask is released
+    confirm_frames: int = Field(2, ge=1)  # a track counts as static evidence once on the camera motion this many frames in a row
+    memory: bool = True  # carry the final mask into the next frame
+    release_frames: int = Field(30, ge=1)  # a carried segment is released after this many frames without motion evidence
+    static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
+    max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
+
+
 #: where ``recording.live: connect`` streams by default: a viewer (or ``rerun --serve-grpc``) on this machine
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -194,6 +223,7 @@ class RunConfig(BaseSettings):
     source_options: SourceOptions = Field(default_factory=SourceOptions)
     synthetic: SyntheticOptions = Field(default_factory=SyntheticOptions)
     fusion: FusionOptions = Field(default_factory=FusionOptions)
+    guard: GuardOptions = Field(default_factory=GuardOptions)
     recording: RecordingOptions = Field(default_factory=RecordingOptions)
     components: dict[str, dict[str, Any]] = Field(default_factory=dict)  # per-component options by name
     blas_threads: int = Field(1, ge=0)  # BLAS threads (numpy's and OpenCV's OpenBLAS) during a run; 0: the libraries' own default

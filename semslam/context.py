@@ -13,6 +13,7 @@ if TYPE_CHECKING:
     import pluggy
 
     from semslam.config import RunConfig
+    from semslam.motion import CameraMotion
     from semslam.types import DynamicMask, Frame, Instance, Intrinsics, PoseEstimate
 
 
@@ -33,6 +34,7 @@ class RunContext:
     source: Any = None  # the source object being read (e.g. SyntheticSource, whose .seq knows the scene)
     components: dict[str, list[Any]] = field(default_factory=dict)
     trajectory: list[PoseEstimate] = field(default_factory=list)
+    motion_trajectory: list[PoseEstimate] = field(default_factory=list)  # the mask-blind motion's chained poses (semslam.motion), this frame's included once its motion stage ran
     gt_trajectory: list[tuple[float, np.ndarray]] = field(default_factory=list)
     frame_names: list[str] = field(default_factory=list)
     frame_metrics: list[dict[str, float]] = field(default_factory=list)
@@ -59,3 +61,4 @@ class FrameContext:
     instances: list[Instance] = field(default_factory=list)
     masks: list[DynamicMask] = field(default_factory=list)
     metrics: dict[str, float] = field(default_factory=dict)
+    motion: CameraMotion | None = None  # the camera motion since the previous frame, estimated before the detectors and blind to every mask (None: the guard is off)

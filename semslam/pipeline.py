@@ -1,8 +1,10 @@
 """The run loop. It drives the hooks and writes the results folder; it never imports rerun.
 
-Per frame: read → ``semslam_segment`` → ``semslam_detect_dynamic`` (every
-detector) → ``semslam_fuse_masks`` → ``semslam_estimate_pose`` (one backend)
-→ ``semslam_update_map`` → ``semslam_frame_done``. At the end:
+Per frame: read → the camera motion, blind to every mask (:mod:`semslam.motion`) →
+``semslam_segment`` → ``semslam_detect_dynamic`` (every detector) →
+``semslam_fuse_masks`` → the mask guard (:mod:`semslam.guard`: the fused mask checked
+against that motion) → ``semslam_estimate_pose`` (one backend) → ``semslam_update_map``
+→ ``semslam_frame_done``. At the end:
 ``semslam_run_end`` → ``semslam_final_trajectory`` → ``semslam_write_outputs``
 → ``metrics.json``. The results folder is written even when a run is
 interrupted or a stage fails, so nothing already computed is lost.
@@ -24,6 +26,8 @@ from semslam.config import RunConfig
 from semslam.context import FrameContext, RunContext
 from semslam.errors import FrameError, PluginError, SemslamError, SourceError
 from semslam.eval import MaskCounts, trajectory_errors
+from semslam.geometry import start_pose
+from semslam.guard import COUNTERS, MaskGuard
 from semslam.io import atomic_path, atomic_write_json, atomic_write_text, safe_join
 from semslam.journal import JOURNAL, Journal, JournalState, frame_record, read_journal, skip_record
 from semslam.logitems import FrameLog
@@ -34,7 +38,10 @@ from semslam.validate import Invalid, at_frame, check_mask, guard_stages, plugin
 
 log = logging.getLogger(__name__)
 
-STAGES = ("read", "segment", "detect", "fuse", "odometry", "mapping", "observers")
+#: where the guard's per-frame masks are logged (on the camera image, beside the detectors' masks)
+GUARD_MASKS = "world/camera/image/guard"
+
+STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "odometry", "mapping", "observers")
 
 
 def default_out_dir(root: Path = Path("recordings")) -> Path:
@@ -94,6 +101,16 @@ class Pipeline:
         self.odometry = self.registry.create("odometry", config.odometry, config.component_options(config.odometry))
         self.writers = [self.registry.create("writer", n, config.component_options(n)) for n in config.writers]
         self.observers = list(observers or [])
+        self.guard = self._make_guard()
+
+    def _make_guard(self) -> MaskGuard | None:
+        """The mask guard, unless it is switched off or there is nothing to check: every
+        detector is ``none`` (no mask) or declares ``exact_mask`` (ground truth)."""
+        if not self.config.guard.enabled:
+            return None
+        if all(getattr(d, "exact_mask", False) or getattr(d, "name", None) == "none" for d in self.detectors):
+            return None
+        return MaskGuard(self.config.guard)
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -315,7 +332,7 @@ class Pipeline:
                 if isinstance(frame, FrameError):
                     skip(i, frame)
                     continue
-                muted = ("detectors/",) if i % cfg.recording.intermediates_every else ()
+                muted = ("detectors/", GUARD_MASKS) if i % cfg.recording.intermediates_every else ()
                 ctx = FrameContext(run, frame, FrameLog(cfg.recording.enabled and i != warm, muted))
                 if i == warm:
                     # re-run the last frame of the earlier run so trackers and background models start warm
@@ -376,11 +393,20 @@ class Pipeline:
             timings[stage] = (time.perf_counter() - t) * 1e3
             return r
 
+        guard = self.guard
+        if guard is not None:
+            ctx.motion = timed("motion", lambda: guard.observe(frame, start_pose(frame, ctx)))
+            run.motion_trajectory.append(PoseEstimate(frame.timestamp, ctx.motion.pose, "motion", ctx.motion.ok))
         for insts in timed("segment", lambda: hook.semslam_segment(frame=frame, ctx=ctx)):
             ctx.instances.extend(insts or [])
         ctx.masks = [m for m in timed("detect", lambda: hook.semslam_detect_dynamic(frame=frame, ctx=ctx)) if m is not None]
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
+        proposed = fused
+        if guard is not None:
+            decision = timed("guard", lambda: guard.check(frame, proposed, ctx.motion))
+            fused = decision.mask
+            _log_guard(ctx, decision)
         static = ~dilate(fused, cfg.fusion.dilate_px)
         pose = timed("odometry", lambda: hook.semslam_estimate_pose(frame=frame, static_mask=static, ctx=ctx))
         if pose is None:
@@ -399,11 +425,14 @@ class Pipeline:
                 ctx.metrics[f"mask_{k}"] = v
             for k in ("tp", "fp", "fn"):
                 ctx.metrics[f"mask_px_{k}"] = getattr(c, k)
-            for m in ctx.masks:
-                cm = MaskCounts().add(m.mask, frame.gt_dynamic)
-                ctx.metrics[f"mask_f1/{m.detector}"] = cm.scores()["f1"]
+            scored = [(m.detector, m.mask) for m in ctx.masks]
+            if guard is not None:
+                scored.append(("fuser", proposed))  # the fused mask before the guard
+            for det, mask in scored:
+                cm = MaskCounts().add(mask, frame.gt_dynamic)
+                ctx.metrics[f"mask_f1/{det}"] = cm.scores()["f1"]
                 for k in ("tp", "fp", "fn"):
-                    ctx.metrics[f"mask_px_{k}/{m.detector}"] = getattr(cm, k)
+                    ctx.metrics[f"mask_px_{k}/{det}"] = getattr(cm, k)
         return fused, pose
 
     def _finish(self, run: RunContext, done: int, wall: float, stage_ms: dict[str, float], error: BaseException | None, journal: Journal | None = None) -> RunSummary:
@@ -461,6 +490,9 @@ class Pipeline:
             except SemslamError as e:
                 finish_errors.append(f"evaluation: {e}")
         metrics.update(_mask_summary(run.frame_metrics))
+        guard = _guard_summary(run.frame_metrics)
+        if guard:
+            metrics["guard"] = guard
         try:
             for extra in hook.semslam_metrics(run=run):
                 if extra:
@@ -573,6 +605,44 @@ def _mask_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     out["mask_pixel_scores"] = _scores(*(int(sum(r[f"mask_px_{k}"] for r in rows)) for k in ("tp", "fp", "fn")))
     dets = sorted({k.split("/", 1)[1] for r in rows for k in r if k.startswith("mask_px_tp/")})
     out["mask_scores_by_detector"] = {d: _scores(*(int(sum(r.get(f"mask_px_{k}/{d}", 0) for r in rows)) for k in ("tp", "fp", "fn"))) for d in dets}
+    return out
+
+
+def _log_guard(ctx: FrameContext, decision) -> None:
+    """The guard's decisions for one frame: counted in ``ctx.metrics`` (``guard/<counter>``,
+    summed into ``metrics.json``) and logged as masks and scalars under ``guard/``."""
+    if not decision.checked:
+        return
+    for k in COUNTERS:
+        ctx.metrics[f"guard/{k}"] = int(decision.counts.get(k, 0))
+    ctx.metrics["guard/static_share"] = float(decision.static_share)
+    ctx.metrics["guard/support_loss"] = float(decision.support_loss)
+    if ctx.motion is not None:
+        ctx.metrics["guard/motion_ok"] = int(ctx.motion.ok)
+        ctx.metrics["guard/motion_inliers"] = int(ctx.motion.inliers)
+    lg = ctx.log
+    if lg.wants(GUARD_MASKS):
+        if decision.released is not None:
+            lg.mask(f"{GUARD_MASKS}/released", decision.released, label="released", color=(40, 200, 255))
+        if decision.added is not None:
+            lg.mask(f"{GUARD_MASKS}/added", decision.added, label="added", color=(255, 160, 0))
+    if lg.wants("guard/"):
+        for k in (*COUNTERS, "static_share", "support_loss"):
+            lg.scalar(f"guard/{k}", ctx.metrics[f"guard/{k}"])
+
+
+def _guard_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
+    """The guard's counters summed over the run, and its mean static share and support loss."""
+    rows = [m for m in frame_metrics if "guard/filled" in m]
+    if not rows:
+        return {}
+    out: dict[str, Any] = {k: int(sum(r.get(f"guard/{k}", 0) for r in rows)) for k in COUNTERS}
+    out["frames_checked"] = len(rows)
+    out["frames_floor"] = sum(1 for r in rows if r.get("guard/floor_released", 0))
+    out["frames_support"] = sum(1 for r in rows if r.get("guard/support_released", 0))
+    out["motion_lost"] = sum(1 for r in rows if not r.get("guard/motion_ok", 1))
+    out["static_share_mean"] = float(np.mean([r["guard/static_share"] for r in rows]))
+    out["support_loss_mean"] = float(np.mean([r["guard/support_loss"] for r in rows]))
     return out
 
 

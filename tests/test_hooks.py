@@ -26,8 +26,17 @@ def calls():
 
 
 def _run(tmp_path, observers=(), **kw):
+    # the mask guard off: the probe detector's fixed square on a still plane is, rightly, not a mover to it
     opts = dict(
-        source="plane", detectors=["probe"], odometry="probe_odometry", writers=["probe_writer"], plugins=[PROBE], out=tmp_path / "out", recording={"enabled": False}, source_options={"frames": 6}
+        source="plane",
+        detectors=["probe"],
+        odometry="probe_odometry",
+        writers=["probe_writer"],
+        plugins=[PROBE],
+        out=tmp_path / "out",
+        recording={"enabled": False},
+        source_options={"frames": 6},
+        guard={"enabled": False},
     )
     opts.update(kw)
     cfg = build_config(**opts)

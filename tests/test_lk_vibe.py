@@ -16,6 +16,7 @@ from semslam.types import DynamicMask, Frame, Intrinsics
 from semslam_plugins import lk_vibe
 from semslam_plugins.lk_vibe import (
     LKViBeDetector,
+    LKViBeRGBDDetector,
     MotionEstimator,
     PlainViBeDetector,
     ViBe,
@@ -327,32 +328,32 @@ def _pan_rgbd(frames: int = 4):
 
 @pytest.mark.parametrize("run_vibe", ["always", "auto"])
 def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
-    d = LKViBeDetector({"process_scale": 1.0, "run_vibe": run_vibe})
+    d = LKViBeRGBDDetector({"process_scale": 1.0, "run_vibe": run_vibe})
     for frame in _pan_rgbd():
         log = FrameLog()
         ctx = FrameContext(run=None, frame=frame, log=log)  # type: ignore[arg-type]
         out = d.semslam_detect_dynamic(frame=frame, ctx=ctx)
-    assert isinstance(out, DynamicMask) and out.detector == "lk_vibe" and out.mask.shape == (120, 160)
+    assert isinstance(out, DynamicMask) and out.detector == "lk_vibe_rgbd" and out.mask.shape == (120, 160)
     paths = {item.path: item.kind for item in log.items}
     vibe_masks = ("foreground", "segmentation", "updating")
     expected = {
-        "detectors/lk_vibe/tracks/inliers": "points2d",
-        "detectors/lk_vibe/tracks/inliers_flow": "lines2d",
-        "detectors/lk_vibe/tracks/outliers": "points2d",
-        "detectors/lk_vibe/prev_compensated": "image",
-        "detectors/lk_vibe/depth_moved_in": "mask",
-        "detectors/lk_vibe/inlier_ratio": "scalar",
-        "detectors/lk_vibe/median_flow_px": "scalar",
-        "detectors/lk_vibe/compensated": "scalar",
-        "detectors/lk_vibe/ms": "scalar",
+        "detectors/lk_vibe_rgbd/tracks/inliers": "points2d",
+        "detectors/lk_vibe_rgbd/tracks/inliers_flow": "lines2d",
+        "detectors/lk_vibe_rgbd/tracks/outliers": "points2d",
+        "detectors/lk_vibe_rgbd/prev_compensated": "image",
+        "detectors/lk_vibe_rgbd/depth_moved_in": "mask",
+        "detectors/lk_vibe_rgbd/inlier_ratio": "scalar",
+        "detectors/lk_vibe_rgbd/median_flow_px": "scalar",
+        "detectors/lk_vibe_rgbd/compensated": "scalar",
+        "detectors/lk_vibe_rgbd/ms": "scalar",
     }
     if run_vibe == "always":
-        expected.update({f"detectors/lk_vibe/{m}": "mask" for m in vibe_masks})
+        expected.update({f"detectors/lk_vibe_rgbd/{m}": "mask" for m in vibe_masks})
     for p, kind in expected.items():
         assert paths.get(p) == kind, p
-    assert "detectors/lk_vibe/final" not in paths  # the result itself: the pipeline logs it every frame
+    assert "detectors/lk_vibe_rgbd/final" not in paths  # the result itself: the pipeline logs it every frame
     if run_vibe == "auto":  # depth growing made the mask: ViBe+ was not run
-        assert d.last["status"] == "depth" and not any(f"detectors/lk_vibe/{m}" in paths for m in vibe_masks)
+        assert d.last["status"] == "depth" and not any(f"detectors/lk_vibe_rgbd/{m}" in paths for m in vibe_masks)
     # nothing is collected when recording is off
     off = FrameLog(enabled=False)
     d.semslam_detect_dynamic(frame=frame, ctx=FrameContext(run=None, frame=frame, log=off))  # type: ignore[arg-type]
@@ -360,14 +361,14 @@ def test_hook_returns_a_mask_and_logs_intermediates(run_vibe):
     # nor on frames whose intermediates are muted (recording.intermediates_every)
     muted = FrameLog(muted=("detectors/",))
     d.semslam_detect_dynamic(frame=frame, ctx=FrameContext(run=None, frame=frame, log=muted))  # type: ignore[arg-type]
-    assert muted.items == [] and not muted.wants("detectors/lk_vibe") and muted.wants("world/camera")
+    assert muted.items == [] and not muted.wants("detectors/lk_vibe_rgbd") and muted.wants("world/camera")
 
 
 def test_skipping_vibe_under_depth_growing_leaves_the_mask_unchanged():
     frames = _parallax_frames()
     masks = {}
     for mode in ("always", "auto"):
-        d = LKViBeDetector({"process_scale": 1.0, "run_vibe": mode})
+        d = LKViBeRGBDDetector({"process_scale": 1.0, "run_vibe": mode})
         masks[mode] = [d.detect(img, depth, intr) for img, depth, _, intr in frames]
         assert d.last["status"] == ("depth" if mode == "auto" else "compensated")
     assert sum(m.sum() for m in masks["auto"]) > 0  # the mover is found
@@ -375,12 +376,12 @@ def test_skipping_vibe_under_depth_growing_leaves_the_mask_unchanged():
         np.testing.assert_array_equal(a, b)
     # without depth, or when an option needs its verdicts, the auto mode runs ViBe+
     for options, use_depth in (({}, False), ({"grow_support": 0.2}, True)):
-        d = LKViBeDetector({"process_scale": 1.0, **options})
+        d = LKViBeRGBDDetector({"process_scale": 1.0, **options})
         for img, depth, _, intr in frames[:4]:
             d.detect(img, depth if use_depth else None, intr if use_depth else None)
         assert d.last["status"] in ("compensated", "direct") and d.last["vibe"] is not None
     # depth that stops mid-run: the skipped ViBe+ model starts on the first frame without it
-    d = LKViBeDetector({"process_scale": 1.0})
+    d = LKViBeRGBDDetector({"process_scale": 1.0})
     for img, depth, _, intr in frames[:4]:
         d.detect(img, depth, intr)
     assert d.last["status"] == "depth"
@@ -420,7 +421,7 @@ def _registry():
 
 def test_plugin_registers_its_detectors():
     reg = _registry()
-    for name, cls in (("lk_vibe", LKViBeDetector), ("vibe", PlainViBeDetector), ("mog2", lk_vibe.MOG2Detector), ("knn", lk_vibe.KNNDetector)):
+    for name, cls in (("lk_vibe", LKViBeDetector), ("lk_vibe_rgbd", LKViBeRGBDDetector), ("vibe", PlainViBeDetector), ("mog2", lk_vibe.MOG2Detector), ("knn", lk_vibe.KNNDetector)):
         info = reg.get("detector", name)
         assert info.cls is cls and info.summary
     det = reg.create("detector", "lk_vibe", {"process_scale": 1.0})
@@ -464,11 +465,22 @@ def _parallax_frames(n: int = 40, square_z: float = 2.0, square_y: int = 30, ban
     return frames
 
 
+def test_lk_vibe_is_algorithm_1_on_colour_alone():
+    # the paper's method: the same masks with and without depth; the RGB-D variant uses it
+    frames = _parallax_frames()[:8]
+    a, b, c = LKViBeDetector({"process_scale": 1.0}), LKViBeDetector({"process_scale": 1.0}), LKViBeRGBDDetector({"process_scale": 1.0})
+    differs = False
+    for img, depth, _, intr in frames:
+        np.testing.assert_array_equal(a.detect(img, depth, intr), b.detect(img))
+        differs |= not np.array_equal(c.detect(img, depth, intr), b.last["final"])
+    assert differs and LKViBeDetector.Config().use_depth is False and LKViBeRGBDDetector.Config().use_depth is True
+
+
 def test_depth_explains_parallax_that_the_homography_misses():
     frames = _parallax_frames()
     rates, recalls = {}, {}
     for use_depth in (False, True):
-        d = LKViBeDetector({"process_scale": 1.0})
+        d = LKViBeRGBDDetector({"process_scale": 1.0})
         counts = MaskCounts()
         for i, (img, depth, gt, intr) in enumerate(frames):
             m = d.detect(img, depth if use_depth else None, intr if use_depth else None)
@@ -486,7 +498,7 @@ def test_depth_change_seeds_grow_to_the_whole_mover():
     # (3 of its 20 px per frame); the depth-connected region grown from it is the whole square
     # (without the static cut: the square's interior overlaps its own past position one frame back)
     frames = _parallax_frames()
-    d = LKViBeDetector({"process_scale": 1.0, "veto_gap": 1, "grow_cut_static": False})
+    d = LKViBeRGBDDetector({"process_scale": 1.0, "veto_gap": 1, "grow_cut_static": False})
     final, seeds = MaskCounts(), MaskCounts()
     for i, (img, depth, gt, intr) in enumerate(frames):
         m = d.detect(img, depth, intr)
@@ -504,7 +516,7 @@ def test_confirmed_static_surfaces_are_cut_out_of_the_growing():
     scores = {}
     for cut in (False, True):
         # the tolerance covers the PnP error of this crafted scene (up to 3 cm along z over 5 frames)
-        d = LKViBeDetector({"process_scale": 1.0, "grow_cut_static": cut, "static_abs_m": 0.05})
+        d = LKViBeRGBDDetector({"process_scale": 1.0, "grow_cut_static": cut, "static_abs_m": 0.05})
         counts = MaskCounts()
         for i, (img, depth, gt, intr) in enumerate(frames):
             m = d.detect(img, depth, intr)

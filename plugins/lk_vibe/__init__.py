@@ -1,8 +1,10 @@
 """lk_vibe: moving-camera motion detection by LK global-motion compensation and ViBe+.
 
-Registers four detectors:
+Registers five detectors:
 
-* ``lk_vibe`` - the seed paper's Algorithm 1 (:class:`LKViBeDetector`);
+* ``lk_vibe`` - the seed paper's Algorithm 1, on colour alone (:class:`LKViBeDetector`);
+* ``lk_vibe_rgbd`` - the same with the project's RGB-D extensions: depth-fitted motion,
+  parallax check, depth veto, depth growing, static cut (:class:`LKViBeRGBDDetector`);
 * ``vibe`` - plain ViBe without motion compensation (:class:`PlainViBeDetector`);
 * ``mog2``, ``knn`` - OpenCV's background subtractors (:class:`MOG2Detector`, :class:`KNNDetector`).
 
@@ -14,8 +16,8 @@ from __future__ import annotations
 
 from semslam import hookimpl
 
-from .config import KNNConfig, LKViBeConfig, MOG2Config, MotionConfig, PlainViBeConfig, ViBeConfig, ViBePlusConfig
-from .detector import KNNDetector, LKViBeDetector, MOG2Detector, PlainViBeDetector
+from .config import KNNConfig, LKViBeConfig, LKViBeRGBDConfig, MOG2Config, MotionConfig, PlainViBeConfig, ViBeConfig, ViBePlusConfig
+from .detector import KNNDetector, LKViBeDetector, LKViBeRGBDDetector, MOG2Detector, PlainViBeDetector
 from .motion import GlobalMotion, MotionEstimator
 from .vibe import ViBe, ViBePlus, ViBeResult
 
@@ -25,6 +27,8 @@ __all__ = [
     "KNNDetector",
     "LKViBeConfig",
     "LKViBeDetector",
+    "LKViBeRGBDConfig",
+    "LKViBeRGBDDetector",
     "MOG2Config",
     "MOG2Detector",
     "MotionConfig",
@@ -41,4 +45,4 @@ __all__ = [
 
 @hookimpl
 def semslam_register_detectors():
-    return [LKViBeDetector, PlainViBeDetector, MOG2Detector, KNNDetector]
+    return [LKViBeDetector, LKViBeRGBDDetector, PlainViBeDetector, MOG2Detector, KNNDetector]

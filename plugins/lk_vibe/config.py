@@ -71,8 +71,10 @@ class MotionConfig(_Model):
 
 
 class LKViBeConfig(_Model):
-    """The lk_vibe detector: LK global-motion compensation + ViBe+ (Algorithm 1 of the seed paper)."""
+    """The lk_vibe detector: LK global-motion compensation + ViBe+ (Algorithm 1 of the seed paper),
+    on colour alone. The depth options below take effect with ``use_depth`` (``lk_vibe_rgbd``)."""
 
+    use_depth: bool = False  # the RGB-D extensions (depth-fitted motion, parallax check, depth veto, depth growing, static cut); Algorithm 1 uses colour alone
     process_scale: float = Field(0.5, gt=0, le=1)  # work at this fraction of the input size (0.5: 640x480 -> 320x240), mask upsampled back
     static_flow_px: float = Field(0.5, ge=0)  # Algorithm 1: below this accumulated motion (input px) the frame is used directly, unwarped
     rebase_px: float = Field(8.0, ge=0)  # re-anchor the model on the current frame past this accumulated motion (processing px)
@@ -105,6 +107,12 @@ class LKViBeConfig(_Model):
     seed: int = 0  # seed of the ViBe random tables (runs are deterministic)
     motion: MotionConfig = Field(default_factory=MotionConfig)
     vibe: ViBePlusConfig = Field(default_factory=ViBePlusConfig)
+
+
+class LKViBeRGBDConfig(LKViBeConfig):
+    """The lk_vibe_rgbd detector: Algorithm 1 with the project's RGB-D extensions switched on."""
+
+    use_depth: bool = True
 
 
 class PlainViBeConfig(_Model):

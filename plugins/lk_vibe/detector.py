@@ -45,7 +45,7 @@ import numpy as np
 from semslam import DynamicMask, Frame, hookimpl, validate_options
 
 from . import kernels
-from .config import KNNConfig, LKViBeConfig, MOG2Config, PlainViBeConfig
+from .config import KNNConfig, LKViBeConfig, LKViBeRGBDConfig, MOG2Config, PlainViBeConfig
 from .motion import GlobalMotion, MotionEstimator, coverage, gather_index, mask_through, max_corner_displacement, warp_into
 from .vibe import ViBe, ViBePlus, ViBeResult
 
@@ -74,7 +74,9 @@ def _upscale_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 class LKViBeDetector:
-    """LK global-motion compensation + ViBe+ background subtraction (moving-camera motion detector)."""
+    """LK global-motion compensation + ViBe+ background subtraction (moving-camera motion
+    detector): the seed paper's Algorithm 1, on colour alone. It uses no camera pose, only
+    the frame-to-frame homography of its own LK tracks."""
 
     name = "lk_vibe"
     Config = LKViBeConfig
@@ -116,6 +118,8 @@ class LKViBeDetector:
     def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None, intrinsics: Any = None) -> np.ndarray:
         """The dynamic mask (``H x W`` bool) of one RGB frame; frames must come in order."""
         cfg = self.cfg
+        if not cfg.use_depth:
+            depth = None  # Algorithm 1: colour alone
         size = _processing_size(rgb.shape[:2], cfg.process_scale)
         sx = size[0] / rgb.shape[1]
         img = _downscale(rgb, size)
@@ -456,6 +460,20 @@ class LKViBeDetector:
             log_.mask(f"{base}/depth_moved_in", last["depth_new"], label="moved in", color=(255, 120, 40))
         # the final mask is the detector's result: the pipeline logs it every frame, at the
         # input size (world/camera/image/dynamic/lk_vibe)
+
+
+class LKViBeRGBDDetector(LKViBeDetector):
+    """``lk_vibe`` with the project's RGB-D extensions: the global motion fitted on the far
+    tracks and checked for parallax against the rigid (PnP) camera motion, foreground blobs
+    that the rigid motion explains vetoed, and the mask grown over the depth-connected
+    regions around the moving evidence (depth that moved in, moving tracks), with surfaces a
+    past frame confirms cut out.
+
+    Its camera pose is its own: the PnP chain of :class:`MotionEstimator` on its tracks and
+    the previous frames' depth, never the odometry's (no feedback from its masks)."""
+
+    name = "lk_vibe_rgbd"
+    Config = LKViBeRGBDConfig
 
 
 class PlainViBeDetector:

@@ -1,0 +1,265 @@
+"""The mask guard: every frame's dynamic mask is a claim, checked against the camera's motion.
+
+The pipeline runs it between the fuser and the odometry (``guard`` in the run config). It
+holds the mask-blind camera motion of :mod:`semslam.motion` (tracks followed from the
+previous frame, each on or off the camera motion) and decides per rigid segment — the
+regions of the depth image bounded by depth discontinuities — not per pixel:
+
+* **fill**: a segment that the proposed mask covers for at least ``fill`` of its area, or
+  that holds tracks off the camera motion where the mask touches it, is dynamic as a whole
+  (a flat mover sliding sideways is masked entire, not along its leading edges);
+* **release**: proposed pixels on a segment whose tracks agree with the camera motion
+  (``static_tracks`` of them, ``static_share`` on it, each for ``confirm_frames`` frames in
+  a row) are removed: the evidence there is consistent with the camera, and a mask may only
+  remove evidence that is not. A segment with no evidence either way keeps the proposal's
+  own pixels;
+* **memory**: the final mask is carried into the next frame with the estimated motion and
+  each frame's depth; a carried segment stays dynamic until it has shown no motion evidence
+  for ``release_frames`` frames (a mover that pauses stays masked);
+* **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
+  the segments with the weakest evidence are released until it does not (a mask must not
+  starve the odometry);
+* **support**: when the mask would remove more than ``max_support_loss`` of the tracks that
+  carry the camera motion, the segments holding most of them are released (a mask must not
+  steer the camera).
+
+Structure — segments larger than ``structure_fraction`` of the image (floor, walls, a mover
+standing on the floor joins it) — is judged per connected piece of the proposed mask on it,
+never filled. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
+ground truth) is not checked. Every decision is counted per frame (``ctx.metrics``,
+``guard/...``), summed into ``metrics.json`` and logged under ``guard/``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from semslam.motion import CameraMotion, MotionOptions, MotionTracker
+
+#: per-frame counters the pipeline sums into metrics.json's "guard" entry
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released")
+
+
+@dataclass
+class GuardDecision:
+    """What the guard did to one frame's mask (processing resolution counts, full-size mask)."""
+
+    mask: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+    static_share: float = 1.0
+    support_loss: float = 0.0
+    checked: bool = True
+    released: np.ndarray | None = None  # proposed pixels taken out (full size)
+    added: np.ndarray | None = None  # pixels added beyond the proposal (full size)
+
+
+def _down_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (mask.shape[1], mask.shape[0]) == size:
+        return mask.copy()
+    return cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 96
+
+
+def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    if mask.shape == (h, w):
+        return mask
+    return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+
+
+def depth_segments(depth: np.ndarray, valid: np.ndarray, step_abs: float, step_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Label the regions of ``depth`` bounded by depth discontinuities (4-connected; 0: no segment).
+
+    Neighbours are apart when their depths differ by more than ``step_abs + step_rel * depth``.
+    Returns the labels and the area of each label.
+    """
+    d = np.where(valid, depth, 0).astype(np.float32)
+    tol = step_abs + step_rel * d
+    edge = np.zeros(d.shape, bool)
+    dx = np.abs(d[:, 1:] - d[:, :-1]) > np.minimum(tol[:, 1:], tol[:, :-1])
+    dy = np.abs(d[1:, :] - d[:-1, :]) > np.minimum(tol[1:, :], tol[:-1, :])
+    edge[:, :-1] |= dx
+    edge[:-1, :] |= dy
+    n, labels = cv2.connectedComponents((valid & ~edge).astype(np.uint8), connectivity=4)
+    areas = np.bincount(labels.ravel(), minlength=n)
+    areas[0] = 0
+    return labels, areas
+
+
+class MaskGuard:
+    """Checks each frame's proposed dynamic mask against the mask-blind camera motion.
+
+    :param options: the run config's ``guard`` section (:class:`semslam.config.GuardOptions`).
+    """
+
+    def __init__(self, options) -> None:
+        self.opt = options
+        self.tracker = MotionTracker(MotionOptions(**{k: getattr(options, k) for k in MotionOptions.__dataclass_fields__ if hasattr(options, k)}))
+        self._prev_mask: np.ndarray | None = None  # the previous final mask (processing resolution)
+        self._prev_hold: np.ndarray | None = None  # frames since its pixels last showed motion evidence
+        self._prev_depth: np.ndarray | None = None
+
+    # -- motion (before the detectors) ------------------------------------------------------------
+
+    def observe(self, frame, start_pose: np.ndarray) -> CameraMotion:
+        """Track the frame and estimate the camera motion, blind to every mask."""
+        return self.tracker.track(frame.index, frame.rgb, frame.depth, frame.intrinsics, start_pose)
+
+    # -- the check (after the fuser) --------------------------------------------------------------
+
+    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False) -> GuardDecision:
+        """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc)."""
+        if exact or frame.depth is None or motion is None:
+            self._remember(None, None, None)
+            return GuardDecision(proposal, {k: 0 for k in COUNTERS}, checked=False)
+        o = self.opt
+        size = self.tracker.size
+        K = self.tracker.K
+        depth = cv2.resize(frame.depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+        valid = np.isfinite(depth) & (depth > self.tracker.opt.depth_min) & (depth < self.tracker.opt.depth_max)
+        P = _down_mask(proposal, size)
+        labels, areas = depth_segments(depth, valid, o.step_abs_m, o.step_rel)
+        nl = len(areas)
+        total = float(size[0] * size[1])
+        # tracks per segment
+        h, w = depth.shape
+        if motion.tracked:
+            ui = np.clip(np.rint(motion.uv[:, 0]).astype(int), 0, w - 1)
+            vi = np.clip(np.rint(motion.uv[:, 1]).astype(int), 0, h - 1)
+            tl = labels[vi, ui]
+        else:
+            ui = vi = tl = np.zeros(0, int)
+        st = motion.state if motion.ok else np.zeros(len(tl), np.int8)
+        confirmed = (st == 1) & (motion.static_age >= o.confirm_frames)  # on the camera motion for a few frames in a row
+        n_in = np.bincount(tl[confirmed], minlength=nl)
+        n_out = np.bincount(tl[st == -1], minlength=nl)
+        n_in[0] = n_out[0] = 0
+        n = n_in + n_out
+        moving = (n_out >= o.min_moving_tracks) & (n_out >= o.moving_share * np.maximum(n, 1))
+        static_ok = (n >= o.static_tracks) & (n_out <= (1.0 - o.static_share) * n)
+        cover = np.bincount(labels[P], minlength=nl)
+        cover[0] = 0
+        structure = areas > o.structure_fraction * total
+        # memory: last frame's mask moved into this frame
+        C, hold = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), np.zeros(P.shape, np.int32))
+        c_cover = np.bincount(labels[C], minlength=nl)
+        c_hold = np.bincount(labels[C], weights=hold[C], minlength=nl) / np.maximum(c_cover, 1)
+        c_cover[0] = 0
+        touched = (cover > 0) | (c_cover > 0)
+        proposed = cover >= o.fill * np.maximum(areas, 1)
+        carried = (c_cover >= o.fill * np.maximum(areas, 1)) & (c_hold < o.release_frames)
+        active = ~structure & touched & (moving | (proposed & ~static_ok))
+        held = ~structure & ~active & carried
+        dyn = active | held
+        dyn[0] = False
+        counts = {k: 0 for k in COUNTERS}
+        # evidence strength for the fallbacks: tracks > proposal > memory
+        strength = np.where(active & moving, 3.0 + n_out, np.where(active, 1.0 + cover / np.maximum(areas, 1), 0.5))
+        # structure and depth-less pixels: the proposal's own pixels, piece by piece
+        keep_px = P & ((labels == 0) | structure[labels])
+        pieces_n, pieces = cv2.connectedComponents(keep_px.astype(np.uint8), connectivity=8)
+        if pieces_n > 1 and len(tl):
+            pl = pieces[vi, ui]
+            p_in = np.bincount(pl[confirmed], minlength=pieces_n)
+            p_out = np.bincount(pl[st == -1], minlength=pieces_n)
+            p_n = p_in + p_out
+            p_static = (p_n >= o.static_tracks) & (p_out <= (1.0 - o.static_share) * p_n)
+            p_static[0] = False
+            if p_static.any():
+                gone = p_static[pieces]
+                counts["released"] += int(p_static.sum())
+                keep_px &= ~gone
+        # segments the proposal touches with no evidence either way keep the proposal's own pixels
+        unverified = ~structure & ~dyn & ~static_ok & (cover > 0)
+        unverified[0] = False
+        keep_px |= P & unverified[labels]
+        dyn_px = dyn[labels] & (labels > 0)
+        # floor: the odometry keeps at least static_floor of the valid depth
+        nvalid = max(int(valid.sum()), 1)
+
+        def static_share() -> float:
+            return float((valid & ~dyn_px & ~keep_px).sum()) / nvalid
+
+        share = static_share()
+        if share < o.static_floor:
+            for lab in np.flatnonzero(dyn)[np.argsort(strength[dyn], kind="stable")]:
+                dyn[lab] = False
+                counts["floor_released"] += 1
+                dyn_px = dyn[labels] & (labels > 0)
+                share = static_share()
+                if share >= o.static_floor:
+                    break
+            if share < o.static_floor and keep_px.any():
+                keep_px[:] = False
+                counts["floor_released"] += 1
+                share = static_share()
+        # support: the mask must not take away most of the camera motion's tracks
+        loss = 0.0
+        if motion.ok and len(tl):
+            on = st == 1
+            masked_on = (dyn_px | keep_px)[vi, ui] & on
+            total_on = int(on.sum())
+            loss = float(masked_on.sum()) / max(total_on, 1)
+            if loss > o.max_support_loss:
+                per = np.bincount(tl[masked_on], minlength=nl)
+                for lab in np.argsort(-per, kind="stable"):
+                    if per[lab] == 0 or loss <= o.max_support_loss:
+                        break
+                    if dyn[lab]:
+                        dyn[lab] = False
+                        counts["support_released"] += 1
+                        dyn_px = dyn[labels] & (labels > 0)
+                        masked_on = (dyn_px | keep_px)[vi, ui] & on
+                        loss = float(masked_on.sum()) / max(total_on, 1)
+                if loss > o.max_support_loss and keep_px.any():
+                    keep_px[:] = False
+                    counts["support_released"] += 1
+                    dyn_px = dyn[labels] & (labels > 0)
+                    loss = float((dyn_px[vi, ui] & on).sum()) / max(total_on, 1)
+                share = static_share()
+        counts["filled"] = int((dyn & active).sum())
+        counts["held"] = int((dyn & held).sum())
+        released_segments = touched & ~dyn & ~structure & ~unverified & (cover > 0)
+        counts["released"] += int(released_segments.sum())
+        # the full-size mask: the proposal where it is kept, whole dynamic segments added
+        final_small = dyn_px | keep_px
+        full = proposal.shape
+        kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
+        mask = (proposal & kept_region) | _up_mask(dyn_px, full)
+        # memory for the next frame: pixels with active evidence restart their count
+        new_hold = np.where(active[labels] & (labels > 0), 0, hold + 1).astype(np.int32)
+        new_hold[keep_px] = 0
+        self._remember(final_small, new_hold, depth)
+        return GuardDecision(mask, counts, share, loss, True, proposal & ~mask, mask & ~proposal)
+
+    def _remember(self, mask, hold, depth) -> None:
+        self._prev_mask, self._prev_hold, self._prev_depth = mask, hold, depth
+
+    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray]:
+        """The previous final mask moved into this frame (its pixels lifted with the previous
+        depth, moved by the camera motion, projected), and each carried pixel's hold count."""
+        C = np.zeros(depth.shape, bool)
+        hold = np.zeros(depth.shape, np.int32)
+        if self._prev_mask is None or not self._prev_mask.any():
+            return C, hold
+        vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
+        if not len(vs):
+            return C, hold
+        z = self._prev_depth[vs, us].astype(np.float64)
+        X = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], 1)
+        Tc = np.linalg.inv(motion.T_prev_cur)
+        Y = X @ Tc[:3, :3].T + Tc[:3, 3]
+        zz = np.where(Y[:, 2] > 1e-3, Y[:, 2], np.nan)
+        u = np.rint(K.fx * Y[:, 0] / zz + K.cx)
+        v = np.rint(K.fy * Y[:, 1] / zz + K.cy)
+        h, w = depth.shape
+        ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        u, v, hv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]]
+        C[v, u] = True
+        hold[v, u] = hv
+        k = np.ones((3, 3), np.uint8)
+        Cd = cv2.dilate(C.astype(np.uint8), k) > 0
+        hold = cv2.dilate(hold.astype(np.float32), k).astype(np.int32)  # holes take a neighbour's count
+        return Cd & valid, hold

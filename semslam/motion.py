@@ -1,0 +1,314 @@
+"""The camera's motion between consecutive frames, estimated without any dynamic mask.
+
+:class:`MotionTracker` follows corners from frame to frame with pyramidal Lucas-Kanade
+(forward-backward checked), lifts them with both frames' depth and fits the rigid camera
+motion by RANSAC over 3-point Kabsch hypotheses. No detector's mask takes part, so the
+estimate cannot be steered by a bad mask: the mask guard (:mod:`semslam.guard`) checks
+every mask against it, and detectors that need a camera pose (``depth_check``) take it
+from here instead of from the masked odometry.
+
+Tracks live across frames and keep a history: their positions over the last ``baseline``
+frames, how many frames in a row each one agreed with the camera motion (``static_age``)
+and when it last disagreed. A track is on the camera motion when it agrees with both the
+frame-to-frame motion and the motion since the oldest of those positions (a mover drifting
+by a fraction of a pixel per frame is caught over five). RANSAC weighs hypotheses by that
+history, so once a mover is known to move its tracks no longer vote for the camera's motion
+even when it fills most of the view.
+
+Conventions: ``T_prev_cur`` maps points of the current camera frame into the previous
+camera frame (``X_prev = T_prev_cur @ X_cur``); ``pose`` is the chained camera-to-world
+pose of the current frame, started at the run's start pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from semslam.types import Intrinsics
+
+
+@dataclass
+class MotionOptions:
+    """How the mask-blind motion is estimated (the ``guard`` section of the run config holds these)."""
+
+    scale: float = 0.5  # work at this fraction of the input size
+    max_tracks: int = 300  # tracks kept per frame
+    min_distance_px: int = 7  # new corners at least this far from each other and from live tracks (processing px)
+    win_size: int = 11  # LK window (processing px)
+    max_level: int = 2  # LK pyramid levels above the base (2: up to ~20 processing px per frame)
+    fb_max_px: float = 1.0  # forward-backward check (processing px)
+    inlier_px: float = 1.0  # reprojection tolerance of a track under the frame-to-frame camera motion (processing px)
+    baseline: int = 5  # tracks are also tested against the motion over up to this many frames (a slow mover's drift adds up; the camera's error does not)
+    baseline_px: float = 1.5  # ... within this reprojection error (processing px)
+    inlier_abs_m: float = 0.03  # ... and 3D tolerance where both frames have depth: abs + rel * depth
+    inlier_rel: float = 0.03
+    iterations: int = 200  # RANSAC hypotheses
+    min_inliers: int = 12  # fewer supporting tracks: the motion is unknown for this frame
+    depth_min: float = 0.1
+    depth_max: float = 8.0
+    history_cap: int = 10  # a track's static history counts for at most this many frames in the vote
+    seed: int = 0
+
+
+@dataclass
+class CameraMotion:
+    """One frame's mask-blind motion estimate and the tracks behind it (processing resolution).
+
+    ``uv`` are the tracks' positions in the current frame and ``uv_prev`` in the previous one;
+    ``state`` per track: 1 on the camera motion, -1 off it (moving), 0 unknown (no depth, or
+    no motion). ``ok`` is False when the motion could not be estimated (first frame, too few
+    tracks); ``T_prev_cur`` is then the constant-velocity guess.
+    """
+
+    index: int
+    ok: bool
+    T_prev_cur: np.ndarray
+    pose: np.ndarray
+    uv: np.ndarray
+    uv_prev: np.ndarray
+    state: np.ndarray
+    static_age: np.ndarray
+    moved_recently: np.ndarray
+    inliers: int = 0
+    scale: float = 0.5
+    info: dict = field(default_factory=dict)
+
+    @property
+    def tracked(self) -> int:
+        return int(len(self.uv))
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """The rigid transform T (4x4) minimising sum w |P - T Q|^2 (P, Q: (N, 3))."""
+    if w is None:
+        w = np.ones(len(P))
+    w = w / w.sum()
+    cp, cq = w @ P, w @ Q
+    H = ((Q - cq) * w[:, None]).T @ (P - cp)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    D = np.diag([1.0, 1.0, d])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cp - R @ cq
+    return T
+
+
+def _kabsch_batch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Kabsch for a batch of minimal samples: P, Q (B, 3, 3) -> (B, 4, 4), P ~ T Q."""
+    cp, cq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
+    H = np.einsum("bni,bnj->bij", Q - cq, P - cp)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
+    Vt = Vt.copy()
+    Vt[:, 2, :] *= d[:, None]
+    R = np.einsum("bji,bkj->bik", Vt, U)
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = cp[:, 0] - np.einsum("bij,bj->bi", R, cq[:, 0])
+    return T
+
+
+def lift(uv: np.ndarray, depth: np.ndarray, K: Intrinsics, dmin: float, dmax: float) -> tuple[np.ndarray, np.ndarray]:
+    """3D points (N, 3) of pixel positions ``uv`` on ``depth`` (nearest pixel) and whether each is valid."""
+    h, w = depth.shape
+    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    z = depth[vi, ui].astype(np.float64)
+    ok = np.isfinite(z) & (z > dmin) & (z < dmax)
+    z = np.where(ok, z, 1.0)
+    X = np.stack([(uv[:, 0] - K.cx) * z / K.fx, (uv[:, 1] - K.cy) * z / K.fy, z], axis=1)
+    return X, ok
+
+
+def _small_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (depth.shape[1], depth.shape[0]) == size:
+        return depth
+    return cv2.resize(depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+
+
+class MotionTracker:
+    """Frame-to-frame camera motion from persistent LK tracks and depth, blind to every mask."""
+
+    def __init__(self, options: MotionOptions | None = None) -> None:
+        self.opt = options or MotionOptions()
+        self._rng = np.random.default_rng(self.opt.seed)
+        self.reset()
+
+    def reset(self, pose: np.ndarray | None = None) -> None:
+        self._grey = None
+        self._depth = None
+        self._uv = np.zeros((0, 2), np.float32)
+        self._age = np.zeros(0, np.int32)  # frames in a row on the camera motion
+        self._moved = np.zeros(0, np.int32)  # frames since the track was last off the camera motion (large: never)
+        self._hist = np.zeros((0, max(1, self.opt.baseline), 2), np.float32)  # [:, k]: the track k + 1 frames back (nan: not tracked then)
+        self._past: list[tuple[np.ndarray | None, np.ndarray]] = []  # [k]: (depth, pose) k + 1 frames back
+        self._velocity = np.eye(4)
+        self.pose = None if pose is None else np.array(pose, float)
+        self.size = None
+        self.K = None
+
+    # -- the estimate ---------------------------------------------------------------------------
+
+    def track(self, index: int, rgb: np.ndarray, depth: np.ndarray | None, intrinsics: Intrinsics, start_pose: np.ndarray) -> CameraMotion:
+        """Follow the tracks into this frame and estimate the camera motion since the previous one."""
+        o = self.opt
+        h, w = rgb.shape[:2]
+        size = (max(8, int(round(w * o.scale))), max(8, int(round(h * o.scale))))
+        if self.size != size or self.K is None:
+            self.size = size
+            self.K = intrinsics.scaled(*size)
+        grey = cv2.cvtColor(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
+        dsmall = _small_depth(depth, size) if depth is not None else None
+        if self.pose is None:
+            self.pose = np.array(start_pose, float)
+        n0 = len(self._uv)
+        uv_prev = self._uv
+        info: dict = {}
+        T = self._velocity.copy()
+        ok = False
+        state = np.zeros(0, np.int8)
+        if self._grey is not None and n0:
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._grey, grey, uv_prev.reshape(-1, 1, 2), None, winSize=(o.win_size, o.win_size), maxLevel=o.max_level)
+            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._grey, p1, None, winSize=(o.win_size, o.win_size), maxLevel=o.max_level)
+            p1 = p1.reshape(-1, 2)
+            fb = np.linalg.norm(p0r.reshape(-1, 2) - uv_prev, axis=1)
+            keep = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < o.fb_max_px) & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= size[0] - 1) & (p1[:, 1] <= size[1] - 1)
+            uv_prev, uv, age, moved, hist = uv_prev[keep], p1[keep], self._age[keep], self._moved[keep], self._hist[keep]
+            state = np.zeros(len(uv), np.int8)
+            if dsmall is not None and self._depth is not None and len(uv) >= o.min_inliers:
+                T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved)
+            if ok and o.baseline > 1:
+                far = self._baseline_outliers(uv, hist, dsmall, self.pose @ T)
+                info["baseline_outliers"] = int((far & (state == 1)).sum())
+                state[far & (state == 1)] = -1
+            age = np.where(state == 1, age + 1, np.where(state == -1, 0, age))
+            moved = np.where(state == -1, 0, moved + 1)
+        else:
+            uv = np.zeros((0, 2), np.float32)
+            uv_prev = uv
+            age = np.zeros(0, np.int32)
+            moved = np.zeros(0, np.int32)
+            hist = np.zeros((0, max(1, o.baseline), 2), np.float32)
+        if ok:
+            self._velocity = T
+        else:
+            T = self._velocity.copy()  # the constant-velocity guess
+        if self._grey is not None:
+            self._past = [(self._depth, self.pose.copy()), *self._past][: max(1, o.baseline)]
+            hist = np.concatenate([uv_prev.reshape(-1, 1, 2).astype(np.float32), hist[:, :-1]], axis=1) if len(uv) else hist
+        self.pose = self.pose @ T  # world <- prev <- cur
+        motion = CameraMotion(
+            index, ok, T, self.pose.copy(), uv.astype(np.float32), uv_prev.astype(np.float32), state, age.astype(np.int32), moved.astype(np.int32), int((state == 1).sum()), o.scale, info
+        )
+        # top up the tracks for the next frame, away from the live ones
+        self._uv, self._age, self._moved, self._hist = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist)
+        self._grey, self._depth = grey, dsmall
+        return motion
+
+    def _fit(self, uv0, uv1, d0, d1, age, moved):
+        o, K = self.opt, self.K
+        X0, ok0 = lift(uv0, d0, K, o.depth_min, o.depth_max)
+        X1, ok1 = lift(uv1, d1, K, o.depth_min, o.depth_max)
+        both = ok0 & ok1
+        idx = np.flatnonzero(both)
+        state = np.zeros(len(uv0), np.int8)
+        if len(idx) < o.min_inliers:
+            return self._velocity.copy(), state, False, {"reason": "few tracks with depth", "with_depth": int(len(idx))}
+        # a track's vote: its static history counts, a recent move discounts it
+        wts = (1.0 + np.minimum(age, o.history_cap) * 0.5) * np.where(moved < 30, 0.25, 1.0)
+        B = o.iterations
+        samples = idx[self._rng.integers(0, len(idx), (2 * B, 3))]
+        distinct = (samples[:, 0] != samples[:, 1]) & (samples[:, 0] != samples[:, 2]) & (samples[:, 1] != samples[:, 2])
+        samples = samples[distinct][:B]
+        Ts = _kabsch_batch(X0[samples], X1[samples])
+        Ts = np.concatenate([Ts, self._velocity[None]], axis=0)  # the motion model is a hypothesis too
+        inl = self._inliers_batch(Ts, X0, X1, ok0, ok1, uv1)
+        score = (inl * wts[None, :]).sum(1)
+        best = int(np.argmax(score))
+        mask = inl[best]
+        T = Ts[best]
+        settled = moved >= 30  # not off the camera motion in the last 30 frames
+        for _ in range(2):  # refine on the inliers with depth in both frames (the settled ones where there are enough)
+            m = mask & both
+            if (m & settled).sum() >= o.min_inliers:
+                m &= settled
+            if m.sum() < 3:
+                break
+            T = kabsch(X0[m], X1[m], wts[m])
+            mask = self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1)[0]
+        n_in = int((mask & both).sum())
+        if n_in < o.min_inliers:
+            return self._velocity.copy(), state, False, {"reason": "no consensus", "inliers": n_in}
+        tested = ok0  # a track with past depth is judged by reprojection (and 3D where the current depth is known)
+        state[tested & mask] = 1
+        state[tested & ~mask] = -1
+        return T, state, True, {"with_depth": int(len(idx)), "inliers": int(mask.sum())}
+
+    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1):
+        """(B, N) bool: tracks consistent with each hypothesis T_prev_cur."""
+        o, K = self.opt, self.K
+        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+        # previous points in the current camera: R^T (X0 - t), as one batched product
+        Xp = np.matmul((X0[None, :, :] - t[:, None, :]).astype(np.float32), R.astype(np.float32))
+        z = Xp[..., 2]
+        zs = np.where(z > 1e-3, z, 1e-3)
+        u = K.fx * Xp[..., 0] / zs + K.cx
+        v = K.fy * Xp[..., 1] / zs + K.cy
+        e2 = (u - uv1[None, :, 0]) ** 2 + (v - uv1[None, :, 1]) ** 2
+        good = (e2 < o.inlier_px**2) & (z > 1e-3) & ok0[None]
+        diff = Xp - X1[None].astype(np.float32)
+        d3 = (diff * diff).sum(2)
+        tol = o.inlier_abs_m + o.inlier_rel * X1[None, :, 2]
+        good &= ~ok1[None] | (d3 < tol * tol)
+        return good
+
+    def _top_up(self, grey, uv, age, moved, hist):
+        o = self.opt
+        need = o.max_tracks - len(uv)
+        if need <= 0:
+            return uv, age, moved, hist
+        block = np.full(grey.shape, 255, np.uint8)
+        for x, y in uv:
+            cv2.circle(block, (int(x), int(y)), o.min_distance_px, 0, -1)
+        pts = cv2.goodFeaturesToTrack(grey, maxCorners=need, qualityLevel=0.01, minDistance=o.min_distance_px, mask=block, blockSize=5)
+        if pts is None:
+            return uv, age, moved, hist
+        pts = pts.reshape(-1, 2).astype(np.float32)
+        return (
+            np.concatenate([uv, pts]),
+            np.concatenate([age, np.zeros(len(pts), np.int32)]),
+            np.concatenate([moved, np.full(len(pts), 1000, np.int32)]),
+            np.concatenate([hist, np.full((len(pts), hist.shape[1], 2), np.nan, np.float32)]),
+        )
+
+    def _baseline_outliers(self, uv, hist, depth, pose):
+        """Tracks that the camera motion since their oldest kept position (up to ``baseline``
+        frames back, with that frame's depth) does not explain."""
+        o, K = self.opt, self.K
+        out = np.zeros(len(uv), bool)
+        if not len(uv) or not self._past:
+            return out
+        have = np.isfinite(hist[:, :, 0])
+        have[:, len(self._past) :] = False
+        oldest = np.where(have.any(1), have.shape[1] - 1 - np.argmax(have[:, ::-1], axis=1), -1)
+        for k in range(1, len(self._past)):  # k = 0 is the previous frame: the frame-to-frame test covers it
+            sel = np.flatnonzero(oldest == k)
+            d_k, pose_k = self._past[k]
+            if not len(sel) or d_k is None:
+                continue
+            X, ok = lift(hist[sel, k], d_k, K, o.depth_min, o.depth_max)
+            T = np.linalg.inv(pose) @ pose_k  # current camera <- camera k + 1 frames back
+            Y = X @ T[:3, :3].T + T[:3, 3]
+            z = Y[:, 2]
+            good = ok & (z > 1e-3)
+            zs = np.where(good, z, 1.0)
+            u = K.fx * Y[:, 0] / zs + K.cx
+            v = K.fy * Y[:, 1] / zs + K.cy
+            e2 = (u - uv[sel, 0]) ** 2 + (v - uv[sel, 1]) ** 2
+            out[sel[good & (e2 > o.baseline_px**2)]] = True
+        return out

@@ -1,0 +1,226 @@
+"""The mask guard (semslam.guard) and the mask-blind camera motion (semslam.motion) on small
+crafted scenes: a textured wall, a floor and a flat panel in front of them, rendered exactly
+(colour and depth) for a camera that translates sideways."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from semslam.config import GuardOptions, RunConfig
+from semslam.guard import COUNTERS, MaskGuard, depth_segments
+from semslam.motion import MotionTracker, kabsch
+from semslam.types import Frame, Intrinsics
+
+W, H = 320, 240
+K = Intrinsics(250.0, 250.0, 159.5, 119.5, W, H, 5000.0, "test")
+WALL_Z = 3.0
+PANEL_Z = 1.5
+
+
+def _texture(seed: int, size: int = 1024) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = rng.integers(0, 256, (size // 8, size // 8, 3), dtype=np.uint8)
+    t = cv2.resize(t, (size, size), interpolation=cv2.INTER_CUBIC)
+    fine = rng.integers(0, 60, (size, size, 3), dtype=np.uint8)
+    return cv2.add(cv2.GaussianBlur(t, (0, 0), 2.0), fine)
+
+
+WALL_TEX, PANEL_TEX = _texture(1), _texture(2)
+
+
+def render(cam_x: float, panel_x: float | None, panel_w: float = 0.6, panel_h: float = 0.8, index: int = 0) -> Frame:
+    """The wall at WALL_Z and (when ``panel_x`` is given) a panel of panel_w x panel_h metres at
+    PANEL_Z whose left edge is at world x ``panel_x``; the camera at (cam_x, 0, 0) looking along +z."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    rx, ry = (u - K.cx) / K.fx, (v - K.cy) / K.fy
+    depth = np.full((H, W), WALL_Z, np.float32)
+    # the wall's texture is fixed to the world: 200 texels per metre
+    mx, my = (rx * WALL_Z + cam_x) * 200 + 512, ry * WALL_Z * 200 + 512
+    rgb = cv2.remap(WALL_TEX, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    gt = np.zeros((H, W), bool)
+    if panel_x is not None:
+        X, Y = rx * PANEL_Z + cam_x, ry * PANEL_Z
+        gt = (X >= panel_x) & (X < panel_x + panel_w) & (np.abs(Y) < panel_h / 2)
+        px, py = (X - panel_x) * 400 + 100, Y * 400 + 512  # the panel's texture moves with it
+        prgb = cv2.remap(PANEL_TEX, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        rgb[gt] = prgb[gt]
+        depth[gt] = PANEL_Z
+    pose = np.eye(4)
+    pose[0, 3] = cam_x
+    return Frame(index, index / 30.0, np.ascontiguousarray(rgb), depth, K, gt_pose=pose, gt_dynamic=gt)
+
+
+def sequence(n: int, cam_step: float = 0.01, panel_step: float = 0.02, pause_from: int | None = None) -> list[Frame]:
+    frames = []
+    x = -0.6
+    for i in range(n):
+        moving = pause_from is None or i < pause_from
+        frames.append(render(i * cam_step, x, index=i))
+        if moving:
+            x += panel_step
+    return frames
+
+
+def leading_edge(frame: Frame, width_px: int = 6) -> np.ndarray:
+    """What a colour-change detector sees of a flat mover sliding right: a strip at its leading edge."""
+    gt = frame.gt_dynamic
+    cols = np.flatnonzero(gt.any(0))
+    mask = np.zeros_like(gt)
+    if len(cols):
+        mask[:, cols[-1] - width_px + 1 : cols[-1] + 1] = gt[:, cols[-1] - width_px + 1 : cols[-1] + 1]
+    return mask
+
+
+def f1(mask: np.ndarray, gt: np.ndarray) -> float:
+    tp = float((mask & gt).sum())
+    return 2 * tp / max(float(mask.sum() + gt.sum()), 1.0)
+
+
+# -- the motion ---------------------------------------------------------------------------------
+
+
+def test_kabsch_recovers_a_rigid_transform():
+    rng = np.random.default_rng(0)
+    Q = rng.normal(size=(30, 3))
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0]
+    T[:3, 3] = [0.3, -0.1, 0.2]
+    P = Q @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(kabsch(P, Q), T, atol=1e-9)
+
+
+def test_motion_follows_the_camera_and_flags_the_mover_tracks():
+    frames = sequence(12)
+    tr = MotionTracker()
+    errs, moving_on_panel, static_on_panel = [], 0, 0
+    for f in frames:
+        m = tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose)
+        if f.index >= 2:
+            assert m.ok
+            errs.append(abs(m.T_prev_cur[0, 3] - 0.01))  # X_prev = T X_cur: the camera moved +1 cm in x
+            gt_small = cv2.resize(f.gt_dynamic.astype(np.uint8), tr.size, interpolation=cv2.INTER_NEAREST) > 0
+            on = gt_small[np.clip(np.rint(m.uv[:, 1]).astype(int), 0, tr.size[1] - 1), np.clip(np.rint(m.uv[:, 0]).astype(int), 0, tr.size[0] - 1)]
+            moving_on_panel += int((m.state[on] == -1).sum())
+            static_on_panel += int((m.state[on] == 1).sum())
+    assert np.median(errs) < 2e-3  # the wall carries the estimate, not the panel
+    assert moving_on_panel > 10 * max(static_on_panel, 1)
+    assert abs(tr.pose[0, 3] - frames[-1].gt_pose[0, 3]) < 0.02
+
+
+# -- the guard ----------------------------------------------------------------------------------
+
+
+def _run_guard(frames, proposals, **options):
+    guard = MaskGuard(GuardOptions(**options))
+    out = []
+    for f, p in zip(frames, proposals):
+        motion = guard.observe(f, f.gt_pose)
+        out.append(guard.check(f, p, motion))
+    return out
+
+
+def test_depth_segments_split_at_depth_steps():
+    f = render(0.0, -0.3)
+    labels, areas = depth_segments(f.depth, f.depth > 0, 0.03, 0.03)
+    panel = np.unique(labels[f.gt_dynamic])
+    panel = panel[panel > 0]  # 0: the discontinuity pixels themselves
+    assert len(panel) == 1
+    assert areas[panel[0]] == pytest.approx(f.gt_dynamic.sum(), rel=0.05)  # the panel alone, the wall apart
+    assert labels[0, 0] != panel[0]
+
+
+def test_a_sliding_panel_is_masked_whole_not_along_its_edge():
+    frames = sequence(14)
+    props = [leading_edge(f) for f in frames]
+    decisions = _run_guard(frames, props)
+    later = range(4, len(frames))
+    before = np.mean([f1(props[i], frames[i].gt_dynamic) for i in later])
+    after = np.mean([f1(decisions[i].mask, frames[i].gt_dynamic) for i in later])
+    assert before < 0.35 and after > 0.9
+    assert sum(d.counts["filled"] for d in decisions) >= len(later)
+    assert all(d.added is not None and d.added.any() for d in decisions[4:])
+
+
+def test_a_paused_mover_stays_masked_and_is_released_later():
+    # the panel slides for 8 frames, then stands still; the proposal stops with it
+    frames = sequence(30, pause_from=8)
+    props = [leading_edge(f) if i < 8 else np.zeros((H, W), bool) for i, f in enumerate(frames)]
+    decisions = _run_guard(frames, props, release_frames=12)
+    held = [f1(decisions[i].mask, frames[i].gt_dynamic) for i in range(9, 19)]
+    assert min(held) > 0.85  # memory keeps the mover masked while it pauses
+    assert sum(d.counts["held"] for d in decisions[9:]) >= 8
+    assert not decisions[-1].mask.any()  # ... and lets it go once it showed no motion for release_frames
+    # without memory the pause is lost at once
+    plain = _run_guard(frames, props, memory=False)
+    assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) < 0.05
+
+
+def test_a_mask_over_the_static_scene_is_released():
+    # a detector that marks the whole wall (a ghost of the background model, say) and nothing else
+    frames = sequence(10)
+    props = [~f.gt_dynamic for f in frames]
+    decisions = _run_guard(frames, props)
+    for f, d in zip(frames[2:], decisions[2:]):
+        valid = f.depth > 0
+        static = valid & ~d.mask
+        assert static.sum() >= 0.2 * valid.sum()  # the floor on the static share holds
+        assert d.static_share >= 0.2
+        assert d.released is not None and d.released.sum() > 0.5 * f.gt_dynamic.size * 0.5
+    assert sum(d.counts["released"] + d.counts["floor_released"] + d.counts["support_released"] for d in decisions) > 0
+
+
+def test_the_floor_keeps_some_depth_when_the_mask_takes_everything():
+    frames = sequence(6)
+    props = [np.ones((H, W), bool) for _ in frames]
+    decisions = _run_guard(frames, props)
+    for d in decisions:
+        assert d.static_share >= 0.2
+        assert (~d.mask).sum() >= 0.2 * H * W
+
+
+def test_the_first_frame_with_a_mover_is_decided_per_segment():
+    # the very first frame: no motion yet, the proposal covers a third of the panel: the panel whole
+    f = render(0.0, -0.3)
+    p = np.zeros_like(f.gt_dynamic)
+    rows, cols = np.nonzero(f.gt_dynamic)
+    p[rows.min() : rows.max() + 1, cols.min() : cols.min() + (cols.max() - cols.min()) // 2] = True
+    p &= f.gt_dynamic
+    (d,) = _run_guard([f], [p])
+    assert f1(d.mask, f.gt_dynamic) > 0.95
+    assert set(d.counts) == set(COUNTERS)
+
+
+def test_an_exact_mask_is_not_checked():
+    f = render(0.0, -0.3)
+    guard = MaskGuard(GuardOptions())
+    m = guard.observe(f, f.gt_pose)
+    d = guard.check(f, f.gt_dynamic, m, exact=True)
+    assert not d.checked and d.mask is f.gt_dynamic
+
+
+# -- in the pipeline ----------------------------------------------------------------------------
+
+
+def test_the_pipeline_counts_and_logs_the_guard(tmp_path):
+    import json
+
+    from semslam.pipeline import Pipeline
+
+    cfg = RunConfig(
+        source="synthetic", detectors=["lk_vibe"], writers=[], out=str(tmp_path / "on"), source_options={"frames": 12}, recording={"enabled": False}, synthetic={"width": 320, "height": 240}
+    )
+    p = Pipeline(cfg)
+    assert p.guard is not None
+    s = p.run()
+    g = s.metrics["guard"]
+    assert g["frames_checked"] == 12 and set(COUNTERS) <= set(g)
+    assert "fuser" in s.metrics["mask_scores_by_detector"]  # the fused mask before the guard, scored
+    rows = [json.loads(line) for line in (tmp_path / "on" / "per_frame.jsonl").read_text().splitlines()]
+    assert sum("guard/static_share" in (r.get("metrics") or {}) for r in rows) == 12
+    assert "motion" in s.metrics["stage_ms_per_frame"] and "guard" in s.metrics["stage_ms_per_frame"]
+    # off: no guard, no counters; none alone or oracle alone: nothing to check
+    for dets, enabled in ((["lk_vibe"], False), (["none"], True), (["oracle"], True)):
+        cfg2 = cfg.model_copy(update={"detectors": dets, "guard": GuardOptions(enabled=enabled), "out": str(tmp_path / f"{dets[0]}-{enabled}")})
+        assert Pipeline(cfg2).guard is None
