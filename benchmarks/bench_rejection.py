@@ -58,10 +58,12 @@ class BenchSet:
     seeds: range
 
 
-#: the two sets: what tuning may see, and what is kept for evaluation only
+#: the sets: what tuning may see, what is kept for evaluation only, and real recordings of real
+#: movers (evaluation only; no ground-truth masks, so no oracle row and no mask F1)
 SETS = {
     "tuning": BenchSet("tuning", TUNING_KINDS, ("synthetic", "7scenes_000-099"), 1, TUNING_SEEDS),
     "evaluation": BenchSet("evaluation", TUNING_KINDS + EVALUATION_KINDS, ("synthetic", "7scenes_100-199", "7scenes_400-499"), 1000, EVALUATION_SEEDS),
+    "real": BenchSet("real", ("real_people",), ("bonn_crowd_830-909",), 0, range(0, 1)),
 }
 
 DEFAULT_DETECTORS = "none,oracle,lk_vibe,lk_vibe_rgbd,depth_check,dsslam,yolact,lk_vibe_rgbd+yolact"
@@ -86,6 +88,8 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
     """
     out = []
     full = SETS[bset.name]
+    if bset.name == "real":  # recorded as they are: the folder is the source
+        return [(kind, bg, {"folder": str(data / bg)}) for kind in kinds for bg in bset.backgrounds]
     for kind in kinds:
         for bg in bset.backgrounds:
             seed = bset.seed + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(bg)
@@ -138,15 +142,18 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
         name = f"{'*' if kind in EVALUATION_KINDS else ''}{kind}"
         folder = a.out / bset.name / kind / label.replace("/", "_")
         runs_of: dict[str, list[dict]] = {}
-        labels = list(det_sets)
+        real = "folder" in opts
+        sets = [d for d in det_sets if not (real and "oracle" in d.split("+"))]  # a real recording has no ground-truth mask
+        labels = list(sets)
+        source, extra = ([opts["folder"]], {}) if real else (["synthetic"], {"synthetic": opts})
         try:
             if a.guard != "off":
-                res = compare(["synthetic"], det_sets, odometry, folder, frames=a.frames, repeat=a.repeat, writers=[], record=False, synthetic=opts)
-                runs_of.update({d: [r for r in res.rows if r["detectors"] == d] for d in det_sets})
+                res = compare(source, sets, odometry, folder, frames=a.frames, repeat=a.repeat, writers=[], record=False, **extra)
+                runs_of.update({d: [r for r in res.rows if r["detectors"] == d] for d in sets})
             if a.guard != "on":  # the same detector sets with the mask guard off (none and oracle: the guard never acts on them)
-                plain = [d for d in det_sets if d not in ("none", "oracle")] if a.guard == "both" else det_sets
+                plain = [d for d in sets if d not in ("none", "oracle")] if a.guard == "both" else sets
                 if plain:
-                    res = compare(["synthetic"], plain, odometry, folder / "unguarded", frames=a.frames, repeat=a.repeat, writers=[], record=False, synthetic=opts, guard={"enabled": False})
+                    res = compare(source, plain, odometry, folder / "unguarded", frames=a.frames, repeat=a.repeat, writers=[], record=False, guard={"enabled": False}, **extra)
                     suffix = UNGUARDED if a.guard == "both" else ""
                     runs_of.update({d + suffix: [r for r in res.rows if r["detectors"] == d] for d in plain})
                     if a.guard == "both":
@@ -158,7 +165,7 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
         f1: dict[str, float | None] = {}
         for d in labels:
             runs = runs_of[d]
-            f1[d] = _median([r["mask_f1"] for r in runs if r["status"] == "ok"])
+            f1[d] = _median([r["mask_f1"] for r in runs if r["status"] == "ok" and isinstance(r.get("mask_f1"), (int, float))])
             for o in odometry:
                 ate[d, o] = _median([r["ate_rmse_m"] for r in runs if r["odometry"] == o and r["status"] == "ok"])
         none = {o: ate.get(("none", o)) for o in odometry}
@@ -183,7 +190,12 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--set", choices=("tuning", "evaluation", "both"), default="evaluation", help="which set to run (default evaluation)")
+    ap.add_argument(
+        "--set",
+        choices=("tuning", "evaluation", "real", "both", "all"),
+        default="evaluation",
+        help="which set to run: tuning, evaluation, real (recorded people, evaluation only), both (tuning and evaluation) or all (default evaluation)",
+    )
     ap.add_argument("--kinds", default=None, help="catalogue kinds, comma separated (default: every kind of the set)")
     ap.add_argument("--frames", type=int, default=60, help="frames per sequence (default 60)")
     ap.add_argument("--detectors", default=DEFAULT_DETECTORS, help=f"detector sets, comma separated (default {DEFAULT_DETECTORS})")
@@ -208,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         print(f"unknown kind(s): {', '.join(unknown)}; the catalogue has {', '.join(KINDS)}", file=sys.stderr)
         return 2
-    names = ("tuning", "evaluation") if a.set == "both" else (a.set,)
+    names = {"both": ("tuning", "evaluation"), "all": ("tuning", "evaluation", "real")}.get(a.set, (a.set,))
     header = ["kind", "sequence", "detectors", "mask F1", *(f"{o} ATE m" for o in odometry), "flags"]
     for name in names:
         bset = SETS[name]

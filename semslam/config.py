@@ -129,7 +129,7 @@ class GuardOptions(_Model):
     inlier_px: float = Field(1.0, gt=0)  # a track is on the frame-to-frame camera motion within this reprojection error (processing px) ...
     inlier_abs_m: float = Field(0.03, ge=0)  # ... and within abs + rel * depth in 3D where both frames have depth
     inlier_rel: float = Field(0.03, ge=0)
-    iterations: int = Field(200, ge=10)  # RANSAC hypotheses (3-point Kabsch)
+    iterations: int = Field(100, ge=10)  # RANSAC hypotheses (3-point Kabsch)
     baseline: int = Field(5, ge=1)  # ... and on the motion over up to this many frames (a slow mover's drift adds up) ...
     baseline_px: float = Field(1.5, gt=0)  # ... within this reprojection error (processing px)
     min_inliers: int = Field(12, ge=4)  # fewer supporting tracks: the motion is unknown, the mask goes unchecked by tracks
@@ -137,6 +137,9 @@ class GuardOptions(_Model):
     step_rel: float = Field(0.03, ge=0)
     structure_fraction: float = Field(0.3, gt=0, le=1)  # segments larger than this share of the image are structure: never filled
     fill: float = Field(0.3, ge=0, le=1)  # a segment the mask covers this much of is dynamic as a whole (unless its tracks say static)
+    evidence_px: float = Field(12.0, ge=1)  # a moving track is evidence this far around it (processing px) ...
+    fill_support: float = Field(0.5, ge=0, le=1)  # ... and a segment is filled whole when the proposal and that evidence cover this share of it
+    edge_px: float = Field(3.0, ge=0)  # tracks off the camera motion this close to a depth discontinuity are not motion evidence (an occluding edge drags them; processing px)
     min_moving_tracks: int = Field(2, ge=1)  # tracks off the camera motion that make a touched segment dynamic ...
     moving_share: float = Field(0.5, ge=0, le=1)  # ... when they are at least this share of its tracks
     static_tracks: int = Field(4, ge=1)  # a segment with this many tracks ...
@@ -144,6 +147,7 @@ class GuardOptions(_Model):
     confirm_frames: int = Field(2, ge=1)  # a track counts as static evidence once on the camera motion this many frames in a row
     memory: bool = True  # carry the final mask into the next frame
     release_frames: int = Field(30, ge=1)  # a carried segment is released after this many frames without motion evidence
+    hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

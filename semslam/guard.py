@@ -7,15 +7,18 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 
 * **fill**: a segment that the proposed mask covers for at least ``fill`` of its area, or
   that holds tracks off the camera motion where the mask touches it, is dynamic as a whole
-  (a flat mover sliding sideways is masked entire, not along its leading edges);
-* **release**: proposed pixels on a segment whose tracks agree with the camera motion
-  (``static_tracks`` of them, ``static_share`` on it, each for ``confirm_frames`` frames in
-  a row) are removed: the evidence there is consistent with the camera, and a mask may only
-  remove evidence that is not. A segment with no evidence either way keeps the proposal's
-  own pixels;
+  (a flat mover sliding sideways is masked entire, not along its leading edges) — unless
+  ``static_tracks`` confirmed static tracks lie on its part outside the claim (a mover that
+  depth joins to the table it stands at): the proposal's own pixels are then kept as they are;
+* **release**: the proposal's other pixels are judged per connected piece: a piece whose
+  own tracks agree with the camera motion (``static_tracks`` of them, ``static_share`` on it,
+  each for ``confirm_frames`` frames in a row) is removed: the evidence there is consistent
+  with the camera, and a mask may only remove evidence that is not. A piece with no evidence
+  either way is kept as proposed;
 * **memory**: the final mask is carried into the next frame with the estimated motion and
-  each frame's depth; a carried segment stays dynamic until it has shown no motion evidence
-  for ``release_frames`` frames (a mover that pauses stays masked);
+  each frame's depth; a carried segment that showed motion evidence in ``hold_min_frames``
+  frames stays dynamic until it has shown none for ``release_frames`` frames (a mover that
+  pauses stays masked; a one-frame false alarm is not remembered);
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -24,8 +27,7 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   steer the camera).
 
 Structure — segments larger than ``structure_fraction`` of the image (floor, walls, a mover
-standing on the floor joins it) — is judged per connected piece of the proposed mask on it,
-never filled. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
+standing on the floor joins it) — is never filled. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
 ground truth) is not checked. Every decision is counted per frame (``ctx.metrics``,
 ``guard/...``), summed into ``metrics.json`` and logged under ``guard/``.
 """
@@ -99,6 +101,7 @@ class MaskGuard:
         self.tracker = MotionTracker(MotionOptions(**{k: getattr(options, k) for k in MotionOptions.__dataclass_fields__ if hasattr(options, k)}))
         self._prev_mask: np.ndarray | None = None  # the previous final mask (processing resolution)
         self._prev_hold: np.ndarray | None = None  # frames since its pixels last showed motion evidence
+        self._prev_seen: np.ndarray | None = None  # frames in which its pixels showed motion evidence (capped)
         self._prev_depth: np.ndarray | None = None
 
     # -- motion (before the detectors) ------------------------------------------------------------
@@ -112,7 +115,7 @@ class MaskGuard:
     def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False) -> GuardDecision:
         """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc)."""
         if exact or frame.depth is None or motion is None:
-            self._remember(None, None, None)
+            self._remember(None, None, None, None)
             return GuardDecision(proposal, {k: 0 for k in COUNTERS}, checked=False)
         o = self.opt
         size = self.tracker.size
@@ -134,7 +137,14 @@ class MaskGuard:
         st = motion.state if motion.ok else np.zeros(len(tl), np.int8)
         confirmed = (st == 1) & (motion.static_age >= o.confirm_frames)  # on the camera motion for a few frames in a row
         n_in = np.bincount(tl[confirmed], minlength=nl)
-        n_out = np.bincount(tl[st == -1], minlength=nl)
+        # a track off the camera motion near a depth discontinuity is most often one that an
+        # occluding edge drags along, not a mover: only the ones away from every edge are evidence
+        if len(tl) and o.edge_px > 0:
+            near_edge = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, 3)[vi, ui] <= o.edge_px
+        else:
+            near_edge = np.zeros(len(tl), bool)
+        off = (st == -1) & ~near_edge
+        n_out = np.bincount(tl[off], minlength=nl)
         n_in[0] = n_out[0] = 0
         n = n_in + n_out
         moving = (n_out >= o.min_moving_tracks) & (n_out >= o.moving_share * np.maximum(n, 1))
@@ -143,27 +153,53 @@ class MaskGuard:
         cover[0] = 0
         structure = areas > o.structure_fraction * total
         # memory: last frame's mask moved into this frame
-        C, hold = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), np.zeros(P.shape, np.int32))
+        zeros = np.zeros(P.shape, np.int32)
+        C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
         c_cover = np.bincount(labels[C], minlength=nl)
         c_hold = np.bincount(labels[C], weights=hold[C], minlength=nl) / np.maximum(c_cover, 1)
+        c_seen = np.bincount(labels[C], weights=seen[C], minlength=nl) / np.maximum(c_cover, 1)
         c_cover[0] = 0
         touched = (cover > 0) | (c_cover > 0)
         proposed = cover >= o.fill * np.maximum(areas, 1)
-        carried = (c_cover >= o.fill * np.maximum(areas, 1)) & (c_hold < o.release_frames)
-        active = ~structure & touched & (moving | (proposed & ~static_ok))
-        held = ~structure & ~active & carried
+        # remembered: what the memory covers enough of, that showed motion in a few frames and not too long ago
+        carried = (c_cover >= o.fill * np.maximum(areas, 1)) & (c_hold < o.release_frames) & (c_seen >= o.hold_min_frames)
+        # static evidence beyond the claim: tracks on the camera motion on the part of a segment
+        # the proposal does not cover (a mover merged in depth with the table it stands at; the
+        # memory does not shield a segment from it)
+        if len(tl):
+            n_free = np.bincount(tl[(st == 1) & ~P[vi, ui]], minlength=nl)
+            n_free_c = np.bincount(tl[(st == 1) & ~(P | C)[vi, ui]], minlength=nl)  # a paused mover's own tracks are static: only those beside it count
+        else:
+            n_free = n_free_c = np.zeros(nl, int)
+        fillable = n_free < o.static_tracks
+        # the motion evidence reaches this far: a segment is filled when the proposal and the
+        # surroundings of its moving tracks cover enough of it, else only those parts are kept
+        E = np.zeros(P.shape, np.uint8)
+        if len(tl) and off.any():
+            E[vi[off], ui[off]] = 1
+            r = max(1, int(o.evidence_px))
+            E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        S = P | (E > 0)
+        reach = np.bincount(labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1)
+        claimed = moving | (proposed & ~static_ok)
+        active = ~structure & touched & fillable & reach & claimed
+        local = ~structure & ~active & ~static_ok & moving  # moving, but the evidence covers only part of it
+        held = ~structure & ~active & ~local & (n_free_c < o.static_tracks) & carried
         dyn = active | held
         dyn[0] = False
         counts = {k: 0 for k in COUNTERS}
         # evidence strength for the fallbacks: tracks > proposal > memory
         strength = np.where(active & moving, 3.0 + n_out, np.where(active, 1.0 + cover / np.maximum(areas, 1), 0.5))
-        # structure and depth-less pixels: the proposal's own pixels, piece by piece
-        keep_px = P & ((labels == 0) | structure[labels])
+        # the proposal's pixels outside the dynamic segments (on structure, without depth, on a
+        # segment the proposal only touches) are judged piece by piece: a piece is released when
+        # its own tracks follow the camera motion (static evidence beside it, on the same
+        # segment, does not release it: a mover merged in depth with the table it passes)
+        keep_px = P & ~(dyn[labels] & (labels > 0))
         pieces_n, pieces = cv2.connectedComponents(keep_px.astype(np.uint8), connectivity=8)
         if pieces_n > 1 and len(tl):
             pl = pieces[vi, ui]
             p_in = np.bincount(pl[confirmed], minlength=pieces_n)
-            p_out = np.bincount(pl[st == -1], minlength=pieces_n)
+            p_out = np.bincount(pl[off], minlength=pieces_n)
             p_n = p_in + p_out
             p_static = (p_n >= o.static_tracks) & (p_out <= (1.0 - o.static_share) * p_n)
             p_static[0] = False
@@ -171,10 +207,12 @@ class MaskGuard:
                 gone = p_static[pieces]
                 counts["released"] += int(p_static.sum())
                 keep_px &= ~gone
-        # segments the proposal touches with no evidence either way keep the proposal's own pixels
-        unverified = ~structure & ~dyn & ~static_ok & (cover > 0)
-        unverified[0] = False
-        keep_px |= P & unverified[labels]
+        # beside static evidence the memory's recent pixels are kept too
+        partial = ~structure & ~dyn & ~static_ok & ~fillable & (c_cover > 0)
+        partial[0] = False
+        keep_px |= C & (hold < o.release_frames) & (seen >= o.hold_min_frames) & partial[labels]
+        local[0] = False
+        keep_px |= S & local[labels]
         dyn_px = dyn[labels] & (labels > 0)
         # floor: the odometry keeps at least static_floor of the valid depth
         nvalid = max(int(valid.sum()), 1)
@@ -221,32 +259,32 @@ class MaskGuard:
                 share = static_share()
         counts["filled"] = int((dyn & active).sum())
         counts["held"] = int((dyn & held).sum())
-        released_segments = touched & ~dyn & ~structure & ~unverified & (cover > 0)
-        counts["released"] += int(released_segments.sum())
         # the full-size mask: the proposal where it is kept, whole dynamic segments added
         final_small = dyn_px | keep_px
         full = proposal.shape
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
         # memory for the next frame: pixels with active evidence restart their count
-        new_hold = np.where(active[labels] & (labels > 0), 0, hold + 1).astype(np.int32)
-        new_hold[keep_px] = 0
-        self._remember(final_small, new_hold, depth)
+        evidence = (active[labels] & (labels > 0)) | (keep_px & P)
+        new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
+        new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
+        self._remember(final_small, new_hold, depth, new_seen)
         return GuardDecision(mask, counts, share, loss, True, proposal & ~mask, mask & ~proposal)
 
-    def _remember(self, mask, hold, depth) -> None:
-        self._prev_mask, self._prev_hold, self._prev_depth = mask, hold, depth
+    def _remember(self, mask, hold, depth, seen) -> None:
+        self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen = mask, hold, depth, seen
 
-    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray]:
+    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The previous final mask moved into this frame (its pixels lifted with the previous
-        depth, moved by the camera motion, projected), and each carried pixel's hold count."""
+        depth, moved by the camera motion, projected), and each carried pixel's hold and seen counts."""
         C = np.zeros(depth.shape, bool)
         hold = np.zeros(depth.shape, np.int32)
+        seen = np.zeros(depth.shape, np.int32)
         if self._prev_mask is None or not self._prev_mask.any():
-            return C, hold
+            return C, hold, seen
         vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
         if not len(vs):
-            return C, hold
+            return C, hold, seen
         z = self._prev_depth[vs, us].astype(np.float64)
         X = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], 1)
         Tc = np.linalg.inv(motion.T_prev_cur)
@@ -256,10 +294,13 @@ class MaskGuard:
         v = np.rint(K.fy * Y[:, 1] / zz + K.cy)
         h, w = depth.shape
         ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-        u, v, hv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]]
+        u, v, hv, sv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]], self._prev_seen[vs[ok], us[ok]]
         C[v, u] = True
         hold[v, u] = hv
+        seen[v, u] = sv
         k = np.ones((3, 3), np.uint8)
-        Cd = cv2.dilate(C.astype(np.uint8), k) > 0
-        hold = cv2.dilate(hold.astype(np.float32), k).astype(np.int32)  # holes take a neighbour's count
-        return Cd & valid, hold
+        Cd = cv2.morphologyEx(C.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0  # the forward warp's holes closed, its outline kept
+        holes = Cd & ~C
+        hold[holes] = cv2.dilate(hold.astype(np.float32), k).astype(np.int32)[holes]  # a hole takes a neighbour's count
+        seen[holes] = cv2.dilate(seen.astype(np.float32), k).astype(np.int32)[holes]
+        return Cd & valid, hold, seen

@@ -45,7 +45,7 @@ class MotionOptions:
     baseline_px: float = 1.5  # ... within this reprojection error (processing px)
     inlier_abs_m: float = 0.03  # ... and 3D tolerance where both frames have depth: abs + rel * depth
     inlier_rel: float = 0.03
-    iterations: int = 200  # RANSAC hypotheses
+    iterations: int = 100  # RANSAC hypotheses (scored preemptively: all on 64 tracks, the best 8 on all)
     min_inliers: int = 12  # fewer supporting tracks: the motion is unknown for this frame
     depth_min: float = 0.1
     depth_max: float = 8.0
@@ -227,11 +227,15 @@ class MotionTracker:
         samples = samples[distinct][:B]
         Ts = _kabsch_batch(X0[samples], X1[samples])
         Ts = np.concatenate([Ts, self._velocity[None]], axis=0)  # the motion model is a hypothesis too
-        inl = self._inliers_batch(Ts, X0, X1, ok0, ok1, uv1)
+        # preemptive scoring: every hypothesis on a subset of the tracks, the best few on all of them
+        sub = np.sort(self._rng.choice(len(uv0), min(len(uv0), 64), replace=False))
+        inl_sub = self._inliers_batch(Ts, X0[sub], X1[sub], ok0[sub], ok1[sub], uv1[sub])
+        top = np.argsort(-(inl_sub * wts[sub][None, :]).sum(1), kind="stable")[:8]
+        inl = self._inliers_batch(Ts[top], X0, X1, ok0, ok1, uv1)
         score = (inl * wts[None, :]).sum(1)
         best = int(np.argmax(score))
         mask = inl[best]
-        T = Ts[best]
+        T = Ts[top[best]]
         settled = moved >= 30  # not off the camera motion in the last 30 frames
         for _ in range(2):  # refine on the inliers with depth in both frames (the settled ones where there are enough)
             m = mask & both
@@ -241,6 +245,20 @@ class MotionTracker:
                 break
             T = kabsch(X0[m], X1[m], wts[m])
             mask = self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1)[0]
+        # the 3D fit weighs depth noise as much as image error: finish on the reprojection error
+        # of the previous frame's points in this image (tracks are precise to a fraction of a pixel)
+        m = mask & ok0
+        if (m & settled).sum() >= o.min_inliers:
+            m &= settled
+        if m.sum() >= 6:
+            T1 = self._refine_pnp(T, X0[m], uv1[m])
+            # once more on the tracks this fit explains best (the residuals of a slow mover's tracks stand out now)
+            e = self._reprojection_error(T1, X0, uv1)
+            tight = m & (e < np.median(e[m]) * 2.0 + 0.05)
+            if tight.sum() >= 6:
+                T1 = self._refine_pnp(T1, X0[tight], uv1[tight])
+            T = T1
+            mask = self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1)[0]
         n_in = int((mask & both).sum())
         if n_in < o.min_inliers:
             return self._velocity.copy(), state, False, {"reason": "no consensus", "inliers": n_in}
@@ -248,6 +266,32 @@ class MotionTracker:
         state[tested & mask] = 1
         state[tested & ~mask] = -1
         return T, state, True, {"with_depth": int(len(idx)), "inliers": int(mask.sum())}
+
+    def _reprojection_error(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
+        """Each previous point's distance (processing px) from its track under T_prev_cur ``T``."""
+        Tinv = np.linalg.inv(T)
+        Y = X0 @ Tinv[:3, :3].T + Tinv[:3, 3]
+        z = np.where(Y[:, 2] > 1e-3, Y[:, 2], 1e-3)
+        u = self.K.fx * Y[:, 0] / z + self.K.cx
+        v = self.K.fy * Y[:, 1] / z + self.K.cy
+        return np.hypot(u - uv1[:, 0], v - uv1[:, 1])
+
+    def _refine_pnp(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
+        """T_prev_cur refined by Levenberg-Marquardt on the reprojection error of ``X0`` (previous
+        camera) at ``uv1`` (this image), started at ``T``; ``T`` itself when the refinement fails."""
+        Tcp = np.linalg.inv(T)  # current <- previous, what solvePnP estimates
+        rvec, _ = cv2.Rodrigues(Tcp[:3, :3])
+        tvec = Tcp[:3, 3].reshape(3, 1).copy()
+        try:
+            rvec, tvec = cv2.solvePnPRefineLM(X0.astype(np.float64), uv1.astype(np.float64), self.K.K, None, rvec, tvec)
+        except cv2.error:
+            return T
+        out = np.eye(4)
+        out[:3, :3] = cv2.Rodrigues(rvec)[0]
+        out[:3, 3] = tvec.ravel()
+        if not np.all(np.isfinite(out)):
+            return T
+        return np.linalg.inv(out)
 
     def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1):
         """(B, N) bool: tracks consistent with each hypothesis T_prev_cur."""
@@ -270,11 +314,14 @@ class MotionTracker:
     def _top_up(self, grey, uv, age, moved, hist):
         o = self.opt
         need = o.max_tracks - len(uv)
-        if need <= 0:
+        if need < max(1, o.max_tracks // 5) and len(uv) >= o.min_inliers:  # top up once a fifth is lost (corner detection is most of a frame's cost)
             return uv, age, moved, hist
         block = np.full(grey.shape, 255, np.uint8)
-        for x, y in uv:
-            cv2.circle(block, (int(x), int(y)), o.min_distance_px, 0, -1)
+        if len(uv):
+            h, w = grey.shape
+            block[np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1), np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)] = 0
+            r = o.min_distance_px
+            block = cv2.erode(block, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         pts = cv2.goodFeaturesToTrack(grey, maxCorners=need, qualityLevel=0.01, minDistance=o.min_distance_px, mask=block, blockSize=5)
         if pts is None:
             return uv, age, moved, hist

@@ -413,6 +413,8 @@ class Pipeline:
             raise PluginError(f"odometry {cfg.odometry!r} returned no pose for frame {name}")
         if warm_up:
             return fused, pose
+        if guard is not None and ctx.motion is not None and ctx.motion.ok and run.trajectory:
+            _pose_gap(ctx, run.trajectory[-1].pose, pose.pose)
         timed("mapping", lambda: hook.semslam_update_map(frame=frame, pose=pose, static_mask=static, ctx=ctx))
         run.trajectory.append(pose)
         run.frame_names.append(name)
@@ -631,6 +633,16 @@ def _log_guard(ctx: FrameContext, decision) -> None:
             lg.scalar(f"guard/{k}", ctx.metrics[f"guard/{k}"])
 
 
+def _pose_gap(ctx: FrameContext, prev: np.ndarray, cur: np.ndarray) -> None:
+    """How far the odometry's frame-to-frame motion (with the checked mask) lies from the
+    mask-blind one: ``guard/pose_gap_m`` and ``guard/pose_gap_deg`` (a large gap on a frame
+    says one of them is wrong: the odometry locked onto a mover, or the tracks did)."""
+    rel = np.linalg.inv(prev) @ cur
+    d = np.linalg.inv(rel) @ ctx.motion.T_prev_cur
+    ctx.metrics["guard/pose_gap_m"] = float(np.linalg.norm(d[:3, 3]))
+    ctx.metrics["guard/pose_gap_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+
+
 def _guard_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     """The guard's counters summed over the run, and its mean static share and support loss."""
     rows = [m for m in frame_metrics if "guard/filled" in m]
@@ -643,6 +655,10 @@ def _guard_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     out["motion_lost"] = sum(1 for r in rows if not r.get("guard/motion_ok", 1))
     out["static_share_mean"] = float(np.mean([r["guard/static_share"] for r in rows]))
     out["support_loss_mean"] = float(np.mean([r["guard/support_loss"] for r in rows]))
+    gaps = [r["guard/pose_gap_m"] for r in rows if "guard/pose_gap_m" in r]
+    if gaps:
+        out["pose_gap_m_median"] = float(np.median(gaps))
+        out["pose_gap_m_max"] = float(np.max(gaps))
     return out
 
 

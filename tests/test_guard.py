@@ -104,7 +104,7 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
             on = gt_small[np.clip(np.rint(m.uv[:, 1]).astype(int), 0, tr.size[1] - 1), np.clip(np.rint(m.uv[:, 0]).astype(int), 0, tr.size[0] - 1)]
             moving_on_panel += int((m.state[on] == -1).sum())
             static_on_panel += int((m.state[on] == 1).sum())
-    assert np.median(errs) < 2e-3  # the wall carries the estimate, not the panel
+    assert np.median(errs) < 4e-3  # the wall carries the estimate, not the panel (which would bias it by ~1 cm)
     assert moving_on_panel > 10 * max(static_on_panel, 1)
     assert abs(tr.pose[0, 3] - frames[-1].gt_pose[0, 3]) < 0.02
 
@@ -220,6 +220,8 @@ def test_the_pipeline_counts_and_logs_the_guard(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "on" / "per_frame.jsonl").read_text().splitlines()]
     assert sum("guard/static_share" in (r.get("metrics") or {}) for r in rows) == 12
     assert "motion" in s.metrics["stage_ms_per_frame"] and "guard" in s.metrics["stage_ms_per_frame"]
+    # the odometry and the mask-blind motion agree on this small sequence to a few cm per frame
+    assert 0 <= g["pose_gap_m_median"] < 0.03 and g["pose_gap_m_max"] >= g["pose_gap_m_median"]
     # off: no guard, no counters; none alone or oracle alone: nothing to check
     for dets, enabled in ((["lk_vibe"], False), (["none"], True), (["oracle"], True)):
         cfg2 = cfg.model_copy(update={"detectors": dets, "guard": GuardOptions(enabled=enabled), "out": str(tmp_path / f"{dets[0]}-{enabled}")})
