@@ -142,12 +142,15 @@ class GuardOptions(_Model):
     edge_px: float = Field(3.0, ge=0)  # tracks off the camera motion this close to a depth discontinuity are not motion evidence (an occluding edge drags them; processing px)
     min_moving_tracks: int = Field(2, ge=1)  # tracks off the camera motion that make a touched segment dynamic ...
     moving_share: float = Field(0.5, ge=0, le=1)  # ... when they are at least this share of its tracks
+    strong_tracks: int = Field(6, ge=1)  # a segment of any size, touched by the proposal or not, with this many tracks off the camera motion ...
+    strong_share: float = Field(0.7, ge=0, le=1)  # ... being this share of its tracks is dynamic whole
     static_tracks: int = Field(4, ge=1)  # a segment with this many tracks ...
     static_share: float = Field(0.85, ge=0, le=1)  # ... this share on the camera motion is static: its mask is released
     confirm_frames: int = Field(2, ge=1)  # a track counts as static evidence once on the camera motion this many frames in a row
     memory: bool = True  # carry the final mask into the next frame
     release_frames: int = Field(30, ge=1)  # a carried segment is released after this many frames without motion evidence
-    hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried
+    hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried ...
+    memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

@@ -27,7 +27,9 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   steer the camera).
 
 Structure — segments larger than ``structure_fraction`` of the image (floor, walls, a mover
-standing on the floor joins it) — is never filled. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
+standing on the floor joins it) — is filled only on strong evidence: ``strong_tracks`` tracks
+off the camera motion, ``strong_share`` of its tracks (a large flat mover); so is a segment
+that the proposal did not touch. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
 ground truth) is not checked. Every decision is counted per frame (``ctx.metrics``,
 ``guard/...``), summed into ``metrics.json`` and logged under ``guard/``.
 """
@@ -153,8 +155,23 @@ class MaskGuard:
         cover[0] = 0
         structure = areas > o.structure_fraction * total
         # memory: last frame's mask moved into this frame
+        # the motion evidence reaches this far: a segment is filled when the proposal and the
+        # surroundings of its moving tracks cover enough of it, else only those parts are kept
+        E = np.zeros(P.shape, np.uint8)
+        if len(tl) and off.any():
+            E[vi[off], ui[off]] = 1
+            r = max(1, int(o.evidence_px))
+            E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+        S = P | (E > 0)
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
+        if C.any() and S.any():
+            # a mover still in evidence needs no memory: the memory would only add the trail of
+            # where it was; it is kept for carried pieces that the current evidence left
+            nc, comp = cv2.connectedComponents(C.astype(np.uint8), connectivity=8)
+            seen_now = np.bincount(comp[S & C], minlength=nc) >= o.memory_overlap * np.maximum(np.bincount(comp.ravel(), minlength=nc), 1)
+            seen_now[0] = False
+            C = C & ~seen_now[comp]
         c_cover = np.bincount(labels[C], minlength=nl)
         c_hold = np.bincount(labels[C], weights=hold[C], minlength=nl) / np.maximum(c_cover, 1)
         c_seen = np.bincount(labels[C], weights=seen[C], minlength=nl) / np.maximum(c_cover, 1)
@@ -172,19 +189,25 @@ class MaskGuard:
         else:
             n_free = n_free_c = np.zeros(nl, int)
         fillable = n_free < o.static_tracks
-        # the motion evidence reaches this far: a segment is filled when the proposal and the
-        # surroundings of its moving tracks cover enough of it, else only those parts are kept
-        E = np.zeros(P.shape, np.uint8)
-        if len(tl) and off.any():
-            E[vi[off], ui[off]] = 1
-            r = max(1, int(o.evidence_px))
-            E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-        S = P | (E > 0)
         reach = np.bincount(labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1)
         claimed = moving | (proposed & ~static_ok)
-        active = ~structure & touched & fillable & reach & claimed
+        # strong track evidence (many tracks, nearly all off the camera motion) makes a segment
+        # dynamic whatever its size and whether the proposal saw it: a large flat mover
+        strong = (n_out >= o.strong_tracks) & (n_out >= o.strong_share * np.maximum(n, 1))
+        active = fillable & ((~structure & touched & reach & claimed) | strong)
         local = ~structure & ~active & ~static_ok & moving  # moving, but the evidence covers only part of it
-        held = ~structure & ~active & ~local & (n_free_c < o.static_tracks) & carried
+        # what the memory carries is released where background shows through: tracks inside it
+        # that follow the camera motion and never moved (a paused mover's own tracks moved a
+        # short while ago; the background a mover uncovered has only tracks that never did)
+        if len(tl):
+            inC = C[vi, ui]
+            recent = motion.moved_recently < 30
+            n_bg = np.bincount(tl[inC & (st == 1) & ~recent], minlength=nl)
+            n_mv = np.bincount(tl[inC & recent], minlength=nl)
+        else:
+            n_bg = n_mv = np.zeros(nl, int)
+        uncovered = (n_bg >= o.static_tracks) & (n_bg >= o.static_share * np.maximum(n_bg + n_mv, 1))
+        held = ~structure & ~active & ~local & (n_free_c < o.static_tracks) & carried & ~uncovered
         dyn = active | held
         dyn[0] = False
         counts = {k: 0 for k in COUNTERS}
@@ -265,7 +288,9 @@ class MaskGuard:
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
         # memory for the next frame: pixels with active evidence restart their count
-        evidence = (active[labels] & (labels > 0)) | (keep_px & P)
+        # the memory counts a pixel as seen moving where the proposal or a moving track's
+        # surroundings claimed it, not where a fill only extended the claim
+        evidence = final_small & S
         new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
         self._remember(final_small, new_hold, depth, new_seen)

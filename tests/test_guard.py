@@ -152,9 +152,9 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     assert min(held) > 0.85  # memory keeps the mover masked while it pauses
     assert sum(d.counts["held"] for d in decisions[9:]) >= 8
     assert not decisions[-1].mask.any()  # ... and lets it go once it showed no motion for release_frames
-    # without memory the pause is lost at once
+    # without memory the pause is lost once the tracks' 5-frame baseline no longer spans the motion
     plain = _run_guard(frames, props, memory=False)
-    assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) < 0.05
+    assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
 
 
 def test_a_mask_over_the_static_scene_is_released():
