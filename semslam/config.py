@@ -124,7 +124,8 @@ class GuardOptions(_Model):
     checked against the camera motion estimated without it (:mod:`semslam.motion`)."""
 
     enabled: bool = True  # check every frame's mask (false: the fused mask goes to the odometry as it is)
-    scale: float = Field(0.5, gt=0, le=1)  # work at this fraction of the input size
+    scale: float = Field(0.5, gt=0, le=1)  # track at this fraction of the input size (the "processing px" below) ...
+    segment_scale: float = Field(0.5, gt=0, le=1)  # ... and decide per segment at this fraction of that
     max_tracks: int = Field(300, ge=20)  # LK tracks followed from frame to frame
     inlier_px: float = Field(1.0, gt=0)  # a track is on the frame-to-frame camera motion within this reprojection error (processing px) ...
     inlier_abs_m: float = Field(0.03, ge=0)  # ... and within abs + rel * depth in 3D where both frames have depth

@@ -120,8 +120,11 @@ class MaskGuard:
             self._remember(None, None, None, None)
             return GuardDecision(proposal, {k: 0 for k in COUNTERS}, checked=False)
         o = self.opt
-        size = self.tracker.size
-        K = self.tracker.K
+        tsize = self.tracker.size
+        f = float(getattr(o, "segment_scale", 1.0))
+        size = (max(8, int(round(tsize[0] * f))), max(8, int(round(tsize[1] * f))))
+        f = size[0] / tsize[0]  # guard pixels per motion pixel
+        K = self.tracker.K.scaled(*size)
         depth = cv2.resize(frame.depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
         valid = np.isfinite(depth) & (depth > self.tracker.opt.depth_min) & (depth < self.tracker.opt.depth_max)
         P = _down_mask(proposal, size)
@@ -131,8 +134,8 @@ class MaskGuard:
         # tracks per segment
         h, w = depth.shape
         if motion.tracked:
-            ui = np.clip(np.rint(motion.uv[:, 0]).astype(int), 0, w - 1)
-            vi = np.clip(np.rint(motion.uv[:, 1]).astype(int), 0, h - 1)
+            ui = np.clip(np.rint((motion.uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
+            vi = np.clip(np.rint((motion.uv[:, 1] + 0.5) * f - 0.5).astype(int), 0, h - 1)
             tl = labels[vi, ui]
         else:
             ui = vi = tl = np.zeros(0, int)
@@ -142,7 +145,7 @@ class MaskGuard:
         # a track off the camera motion near a depth discontinuity is most often one that an
         # occluding edge drags along, not a mover: only the ones away from every edge are evidence
         if len(tl) and o.edge_px > 0:
-            near_edge = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, 3)[vi, ui] <= o.edge_px
+            near_edge = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, 3)[vi, ui] <= o.edge_px * f
         else:
             near_edge = np.zeros(len(tl), bool)
         off = (st == -1) & ~near_edge
@@ -160,7 +163,7 @@ class MaskGuard:
         E = np.zeros(P.shape, np.uint8)
         if len(tl) and off.any():
             E[vi[off], ui[off]] = 1
-            r = max(1, int(o.evidence_px))
+            r = max(1, int(round(o.evidence_px * f)))
             E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         S = P | (E > 0)
         zeros = np.zeros(P.shape, np.int32)

@@ -1,0 +1,87 @@
+"""Per-frame cost of dynamic rejection on one core: a detector, the mask-blind motion and the mask guard.
+
+For each detector set the frames of a sequence (640 x 480 by default) are read first, then each
+frame goes through the detectors (``detect``), the motion estimate (``motion``, semslam.motion)
+and the guard's check (``guard``, semslam.guard), one thread for OpenCV and BLAS. Printed: the
+median and 90th percentile of each part and of their sum, in CPU milliseconds of the thread
+(``time.thread_time``: what a frame costs the core, whatever else the machine runs), the first
+``--skip`` frames left out.
+
+Examples::
+
+    python benchmarks/bench_guard.py
+    python benchmarks/bench_guard.py --detectors lk_vibe,lk_vibe_rgbd --source ../shared/data/7scenes_000-099 --frames 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from tables import markdown_table  # noqa: E402
+
+
+def _pct(values: list[float], q: float) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, int(round(q * (len(v) - 1))))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--source", default="synthetic", help="a TUM folder, a bag, or synthetic (default)")
+    ap.add_argument("--detectors", default="lk_vibe_rgbd,lk_vibe", help="detector sets, comma separated, '+' fuses (default lk_vibe_rgbd,lk_vibe)")
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--skip", type=int, default=5, help="frames left out of the figures (start-up)")
+    ap.add_argument("--size", default="640x480", help="synthetic frame size WxH (default 640x480)")
+    a = ap.parse_args(argv)
+
+    import cv2
+    import numpy as np
+
+    from semslam.config import RunConfig
+    from semslam.guard import MaskGuard
+    from semslam.pipeline import open_source
+    from semslam.registry import Registry, get_plugin_manager
+
+    cv2.setNumThreads(1)
+    w, _, h = a.size.partition("x")
+    cfg = RunConfig(source=a.source, synthetic={"width": int(w), "height": int(h)}, source_options={"frames": a.frames})
+    reg = Registry(get_plugin_manager(cfg.plugins))
+    src = open_source(a.source, reg, cfg)
+    frames = [src.frame(i) for i in range(min(a.frames, len(src)))]
+    rows = []
+    for dets in [d.split("+") for d in a.detectors.split(",") if d]:
+        detectors = [reg.create("detector", d, cfg.component_options(d)) for d in dets]
+        guard = MaskGuard(cfg.guard)
+        parts: dict[str, list[float]] = {"detect": [], "motion": [], "guard": [], "total": []}
+        for i, f in enumerate(frames):
+            t0 = time.thread_time()
+            m = guard.observe(f, f.gt_pose if f.gt_pose is not None else np.eye(4))
+            t1 = time.thread_time()
+            mask = np.zeros(f.shape, bool)
+            for d in detectors:
+                mask |= d.detect(f.rgb, f.depth, f.intrinsics)
+            t2 = time.thread_time()
+            guard.check(f, mask, m)
+            t3 = time.thread_time()
+            if i >= a.skip:
+                for k, v in (("motion", t1 - t0), ("detect", t2 - t1), ("guard", t3 - t2), ("total", t3 - t0)):
+                    parts[k].append(v * 1e3)
+        row = ["+".join(dets), f"{f.shape[1]}x{f.shape[0]}"]
+        for k in ("detect", "motion", "guard", "total"):
+            row.append(f"{statistics.median(parts[k]):.1f} / {_pct(parts[k], 0.9):.1f}")
+        rows.append(row)
+        print(f"# {'+'.join(dets)}: {len(parts['total'])} frames", file=sys.stderr, flush=True)
+    print(f"## {src.description}: CPU ms per frame on one thread, median / 90th percentile\n")
+    print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "total"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
