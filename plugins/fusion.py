@@ -1,12 +1,43 @@
-"""The default mask fuser: the union of every detector's mask, with motion confirmation of
-uncertain regions.
+"""The default mask fuser: a verdict per segmented instance, and the motion masks around them.
 
-A detector may mark regions of its verdict as *candidates* (:attr:`DynamicMask.candidates`:
-the ``yolact`` detector's people scoring below ``confirm_below``). With other detectors in
-the run, each candidate region joins the fused mask only when at least
-``fusion.confirm_overlap`` of it lies in another detector's mask (motion evidence); the
-detector's other pixels join as they are. With one detector, its own verdict (``mask``) is
-the fused mask.
+**Per instance** (``fusion.instances``, on by default) when the run has a segmenter (a detector
+that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion detector beside it
+(any other detector: ``lk_vibe``, ``depth_check``, ...):
+
+* what the segmenter marks dynamic itself stays dynamic: for ``yolact`` its instances of
+  "absolutely moving" classes (its ``moving_classes`` scoring ``moving_min_score``, without the
+  pixels far from their median depth). Its *candidate* regions (``yolact``'s people under
+  ``confirm_below``) stay only where ``fusion.confirm_overlap`` of them moves, while the motion
+  masks are trusted (below);
+* every other instance of the segmenter scoring at least ``fusion.instance_min_score`` is judged
+  whole: one of a moving class (``fusion.moving_classes``) is dynamic when the trusted motion
+  masks cover ``fusion.confirm_overlap`` of it, one of any other class (a chair, a box) when they
+  cover ``fusion.instance_overlap`` of it. A dynamic instance joins the fused mask whole (every
+  pixel but those far from its median depth, ``fusion.depth_gate_m`` / ``depth_gate_rel``: a
+  coarse mask's spill onto the wall behind); on a static one, the motion pixels are dropped
+  (``fusion.instance_veto``);
+* motion pixels outside every judged instance pass through while the motion masks are trusted,
+  and only within ``fusion.near_px`` of a dynamic region while they are not.
+
+The motion masks are *trusted* — always by default (``fusion.motion_trust`` 0: the mask guard,
+:mod:`semslam.guard`, checks the fused mask against the camera motion) — or, with
+``fusion.motion_trust`` above 0, while at least that share of their pixels lie on or
+near (:data:`TRUST_NEAR_PX`) what the segmenter rejects itself, in the frames that show both
+(``fusion.trust_min_px`` motion pixels at least; smoothed from frame to frame; trusted until the
+first such frame). A colour-only motion detector on a moving camera fires on much of the static
+scene (``lk_vibe`` on the synthetic rooms: 40-75 % of its pixels lie away from the people);
+passed through, its noise would
+cost the fused mask more than the segmenter's verdict alone, while a detector whose pixels fall
+on the segmenter's movers is believed, and a mover the segmenter does not know (a panel, a door)
+passes through.
+
+**Otherwise** (no segmenter, no motion detector beside it, or ``fusion.instances: false``): the
+union of every detector's mask, with motion confirmation of uncertain regions. A detector may
+mark regions of its verdict as *candidates* (:attr:`DynamicMask.candidates`: the ``yolact``
+detector's people scoring below ``confirm_below``). With other detectors in the run, each
+candidate region joins the fused mask only when at least ``fusion.confirm_overlap`` of it lies in
+another detector's mask (motion evidence); the detector's other pixels join as they are. With
+one detector, its own verdict (``mask``) is the fused mask.
 
 The pipeline then grows the fused mask by ``fusion.dilate_px`` for rejection;
 metrics and saved masks use the fused mask as the fuser returns it.
@@ -14,6 +45,7 @@ metrics and saved masks use the fused mask as the fuser returns it.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from semslam import hookimpl
@@ -47,6 +79,142 @@ def fuse(masks, shape: tuple[int, int], confirm_overlap: float) -> np.ndarray:
     return fused
 
 
+def _bbox(m: np.ndarray) -> tuple[slice, slice] | None:
+    """The smallest slices holding every ``True`` of ``m`` (None when it has none)."""
+    rows = np.flatnonzero(m.any(axis=1))
+    if not len(rows):
+        return None
+    cols = np.flatnonzero(m.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
+def _grow(m: np.ndarray, px: int) -> np.ndarray:
+    """``m`` grown by ``px`` pixels (a square of side ``2 px + 1``)."""
+    if px <= 0 or not m.any():
+        return m.copy()
+    k = 2 * px + 1
+    return cv2.dilate(m.view(np.uint8), np.ones((k, k), np.uint8)).view(bool)
+
+
+def depth_gate(depth: np.ndarray | None, m: np.ndarray, abs_m: float, rel: float) -> np.ndarray:
+    """``m`` without its pixels farther than ``max(abs_m, rel * median)`` from its median depth
+    (pixels without depth are kept; ``m`` itself when it has fewer than 20 readings)."""
+    if depth is None or depth.shape != m.shape or (abs_m <= 0 and rel <= 0):
+        return m
+    zm = depth[m]
+    z = zm[np.isfinite(zm) & (zm > 0)]
+    if len(z) < 20:
+        return m
+    med = float(np.median(z))
+    out = m.copy()
+    out[m] = ~(zm > 0) | (np.abs(zm - med) <= max(abs_m, rel * med))  # no reading (0, NaN) kept; +inf is far
+    return out
+
+
+def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.ndarray | None = None, segmenters=None, state: dict | None = None) -> np.ndarray | None:
+    """The per-instance fusion of the module docstring, with ``opts`` a :class:`FusionOptions`.
+
+    :param segmenters: the names of the run's segmenters (default: the instances' sources);
+        their masks are the segmenters' verdicts, every other mask is motion evidence.
+    :param state: a dict kept from frame to frame (the trust in the motion masks); None: this
+        frame alone.
+    :return: the fused mask, or None where it does not apply (no segmenter's mask, or no motion
+        mask beside it).
+    """
+    seg_names = set(segmenters) if segmenters is not None else {i.source for i in instances if i.source}
+    segs = [m for m in masks if m.detector in seg_names]
+    motion_masks = [m for m in masks if m.detector not in seg_names]
+    if not motion_masks or not segs:
+        return None
+    motion = fuse(motion_masks, shape, opts.confirm_overlap)  # the motion detectors' own fusion
+    verdict = np.zeros(shape, bool)  # the segmenters' own dynamic masks, their candidates included
+    for s in segs:
+        verdict |= s.mask
+    trusted = _trust(motion, verdict, opts, state) >= opts.motion_trust
+    dynamic = verdict.copy()
+    if trusted:  # each candidate region of a segmenter joins only where motion confirms it
+        for s in segs:
+            for c in s.candidates or []:
+                dynamic &= ~c
+        for s in segs:
+            for c in s.candidates or []:
+                area = int(c.sum())
+                if area and int((c & motion).sum()) >= opts.confirm_overlap * area:
+                    dynamic |= c
+    have = {m.detector for m in segs}
+    moving = {c.lower() for c in opts.moving_classes}
+    covered = np.zeros(shape, bool)  # every judged instance's pixels
+    still = np.zeros(shape, bool)  # the pixels of the instances judged static
+    for inst in instances:
+        if inst.source not in have or inst.score < opts.instance_min_score:
+            continue
+        box = _bbox(inst.mask)
+        if box is None:
+            continue
+        m = inst.mask[box]
+        covered[box] |= m
+        mover = inst.class_name.lower() in moving
+        if mover and 2 * int((verdict[box] & m).sum()) >= int(m.sum()):
+            still[box] |= m & ~verdict[box]  # its pixels the segmenter left out (far from its depth) are no motion
+            continue  # a mover the segmenter rejects itself: its verdict stands
+        region = depth_gate(None if depth is None else depth[box], m, opts.depth_gate_m, opts.depth_gate_rel)
+        area = int(region.sum())
+        if not area:
+            continue
+        need = opts.confirm_overlap if mover else opts.instance_overlap
+        if trusted and int((motion[box] & region).sum()) >= need * area:
+            dynamic[box] |= region
+        else:  # still, or only noisy motion on it: no evidence that a chair moves
+            still[box] |= m
+    outside = motion & ~covered
+    if not trusted:
+        outside &= _grow(dynamic, opts.near_px)
+    fused = dynamic | outside
+    # motion on the judged instances: kept on the dynamic ones (their depth-gated rims), dropped on the static ones
+    fused |= motion & covered & ~still if opts.instance_veto else motion & covered
+    return fused
+
+
+#: the weight of a frame's share in the smoothed trust (an exponential moving average)
+TRUST_RATE = 0.5
+#: motion pixels this close (px) to a confident mover count as on it, for the trust
+TRUST_NEAR_PX = 10
+
+
+def _trust(motion: np.ndarray, sure: np.ndarray, opts, state: dict | None) -> float:
+    """The share of the motion masks' pixels on (or within :data:`TRUST_NEAR_PX` of) the
+    confident movers, in the frames that show one where the masks hold ``trust_min_px`` pixels,
+    smoothed over such frames (``state``, :data:`TRUST_RATE`); 1 before the first such frame
+    (the motion masks are believed until the segmenter contradicts them)."""
+    share = None
+    if sure.any():
+        n = int(motion.sum())
+        if n >= opts.trust_min_px:
+            share = int((motion & _grow(sure, TRUST_NEAR_PX)).sum()) / n
+    if state is None:
+        return 1.0 if share is None else share
+    if share is not None:
+        last = state.get("trust")
+        state["trust"] = share if last is None else (1 - TRUST_RATE) * last + TRUST_RATE * share
+    return state.get("trust", 1.0)
+
+
+def segmenter_names(run, instances) -> set[str]:
+    """The run's detectors that segment (implement ``semslam_segment``), and the instances' sources."""
+    names = {i.source for i in instances if i.source}
+    for c in (getattr(run, "components", None) or {}).get("detector", []):
+        if callable(getattr(c, "semslam_segment", None)) and getattr(c, "name", None):
+            names.add(c.name)
+    return names
+
+
 @hookimpl(trylast=True)
 def semslam_fuse_masks(frame, masks, ctx):
-    return fuse(masks, frame.shape, ctx.run.config.fusion.confirm_overlap)
+    opts = ctx.run.config.fusion
+    if opts.instances and len(masks) > 1:
+        instances = list(getattr(ctx, "instances", None) or [])
+        state = ctx.run.state.setdefault("fusion", {})
+        fused = fuse_instances(masks, instances, frame.shape, opts, frame.depth, segmenter_names(ctx.run, instances), state)
+        if fused is not None:
+            return fused
+    return fuse(masks, frame.shape, opts.confirm_overlap)

@@ -117,6 +117,19 @@ class SyntheticOptions(_Model):
 class FusionOptions(_Model):
     dilate_px: int = Field(5, ge=0)  # grow the fused dynamic mask by this many pixels
     confirm_overlap: float = Field(0.2, ge=0.0, le=1.0)  # a detector's candidate region joins the fused mask when this fraction of it is in another detector's mask
+    # per-instance fusion (semslam_plugins.fusion), with a segmenter's instances and a motion detector in the run
+    instances: bool = True  # judge each segmented instance whole (false: the union with candidate confirmation)
+    instance_min_score: float = Field(0.3, ge=0.0, le=1.0)  # instances scoring less are not judged (the motion masks pass over them)
+    # an instance of these classes outside the segmenter's own mask is dynamic when confirm_overlap of it moves (default: semslam.MOVING_CLASS_NAMES)
+    moving_classes: list[str] = Field(default_factory=lambda: list(__import__("semslam.classes", fromlist=["_"]).MOVING_CLASS_NAMES))
+    instance_overlap: float = Field(0.5, ge=0.0, le=1.0)  # ... one of another class when the (trusted) motion masks cover this fraction of it
+    instance_veto: bool = True  # drop the motion pixels on an instance judged static
+    # the motion masks are trusted (they confirm instances; kept outside instances) while this share of their pixels lies on or near the segmenter's movers (0: always; the mask guard checks them against the camera motion)
+    motion_trust: float = Field(0.0, ge=0.0, le=1.0)
+    trust_min_px: int = Field(3000, ge=1)  # a frame's share counts when the motion masks hold this many pixels
+    near_px: int = Field(3, ge=0)  # untrusted motion outside instances is kept only this close to a dynamic instance
+    depth_gate_m: float = Field(0.5, ge=0.0)  # a dynamic instance's pixels farther than this from its median depth are left out (0: off) ...
+    depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
 
 
 class GuardOptions(_Model):

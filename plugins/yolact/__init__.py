@@ -6,10 +6,19 @@ instances of "absolutely moving" classes (people, animals) as dynamic
 ``moving_min_score``, each without the pixels far from its median depth (a coarse mask's
 spill onto the wall or floor behind). Beside other detectors, people scoring under
 ``confirm_below`` are *candidates* the fuser keeps only where another detector sees motion
-in them (:mod:`semslam_plugins.fusion`). It loads the shipped
+in them, while it trusts that detector (:mod:`semslam_plugins.fusion`, which also judges the
+other instances: a chair that moves is rejected whole). It loads the shipped
 small model trained on semslam's synthetic scenes by default, or any official
 YOLACT checkpoint (``yolact_resnet50_54_800000.pth``, ``yolact_base_54_800000.pth``)
 or a model trained with ``semslam yolact train``.
+
+With ``worker`` (the default) each frame is segmented on a worker thread of its own as soon as
+it is read (:func:`semslam_frame_read`, on the reader thread), so the network runs while the
+main thread does the previous frame's detection, fusion, odometry and mapping (torch releases
+the GIL in its convolutions); :func:`semslam_segment` waits for that frame's result. A frame
+that was not handed over (read elsewhere, or out of order) is segmented on the spot. An error
+on the worker is raised by :func:`semslam_segment` of its frame, naming it; the worker stops
+with the run (:func:`semslam_run_end`, after a failed run too).
 
 Class ids: a model trained on semslam's classes reports semslam's ids
 (:mod:`semslam.classes`); a COCO model reports the semslam id where the class
@@ -20,6 +29,9 @@ exists in both tables (person, chair, tv, dog, couch -> sofa, ...) and
 from __future__ import annotations
 
 import logging
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -27,7 +39,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from semslam import BY_NAME, MOVING_CLASS_NAMES, DynamicMask, Instance, class_color, hookimpl, validate_options
+from semslam import BY_NAME, MOVING_CLASS_NAMES, DynamicMask, Instance, PluginError, class_color, hookimpl, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +73,8 @@ class YolactConfig(BaseModel):
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
     threads: int | None = Field(None, ge=1)  # torch CPU threads (default: torch's choice)
     mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
+    worker: bool = True  # segment each frame on a worker thread as it is read, overlapping the other stages (false: in semslam_segment)
+    worker_ahead: int = Field(8, ge=1)  # at most this many frames handed to the worker and not yet taken; later ones are segmented on the spot
 
 
 class YolactDetector:
@@ -95,6 +109,13 @@ class YolactDetector:
         self.class_ids = [self._semslam_id(i, n) for i, n in enumerate(self.class_names)]
         self.moving = {n.lower() for n in self.cfg.moving_classes}
         self._cache: tuple[int, int, list[Instance]] | None = None
+        self._lock = threading.Lock()  # guards the worker and the frames handed to it
+        self._model_lock = threading.Lock()  # one forward pass at a time (the worker's, or one on the spot)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: dict[int, tuple[object, Future]] = {}  # frame index -> (frame, its future)
+        self._closed = False  # after semslam_run_end: no frame is handed over any more
+        self.compute_ms = 0.0  # the network's time over the frames segmented (worker or not)
+        self.frames_segmented = 0
         log.info("yolact: %s on %s, %d classes", self.weights, self.device, len(self.class_names))
 
     @staticmethod
@@ -106,17 +127,28 @@ class YolactDetector:
         return class_color(cid) if cid < 100 else _PALETTE[k % len(_PALETTE)]
 
     def instances(self, frame) -> list[Instance]:
-        """Segment ``frame`` (cached per frame)."""
+        """Segment ``frame`` (cached per frame): the worker's result when the frame was handed to
+        it (:func:`semslam_frame_read`), else on the spot."""
         key = (frame.index, id(frame))
         if self._cache is not None and self._cache[:2] == key:
             return self._cache[2]
-        if self._half:
-            import torch
+        out = self._take(frame)
+        if out is None:
+            out = self._segment(frame)
+        self._cache = (*key, out)
+        return out
 
-            with torch.autocast("cuda", dtype=torch.float16):
+    def _segment(self, frame) -> list[Instance]:
+        """Run the network on ``frame`` (on the calling thread)."""
+        t = time.perf_counter()
+        with self._model_lock:
+            if self._half:
+                import torch
+
+                with torch.autocast("cuda", dtype=torch.float16):
+                    det = self.predictor(frame.rgb)
+            else:
                 det = self.predictor(frame.rgb)
-        else:
-            det = self.predictor(frame.rgb)
         out = []
         for k in range(len(det)):
             ci = int(det.classes[k])
@@ -130,8 +162,69 @@ class YolactDetector:
                     source=self.name,
                 )
             )
-        self._cache = (*key, out)
+        self.compute_ms += (time.perf_counter() - t) * 1e3
+        self.frames_segmented += 1
         return out
+
+    # -- the worker ------------------------------------------------------------------------------
+
+    def submit(self, frame) -> bool:
+        """Hand ``frame`` to the worker thread (started on first use); False when it was not
+        (``worker`` off, the run ended, or ``worker_ahead`` frames already wait)."""
+        if not self.cfg.worker:
+            return False
+        with self._lock:
+            if self._closed or len(self._pending) >= self.cfg.worker_ahead or frame.index in self._pending:
+                return False
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="semslam-yolact")
+            self._pending[frame.index] = (frame, self._pool.submit(self._segment, frame))
+        return True
+
+    def _take(self, frame) -> list[Instance] | None:
+        """The worker's instances for ``frame`` (waiting for them), or None when it was not
+        handed over. Frames handed over before it and never taken are dropped."""
+        with self._lock:
+            entry = self._pending.pop(frame.index, None)
+            stale = [i for i in self._pending if i < frame.index]
+            for i in stale:
+                self._pending.pop(i)[1].cancel()  # not taken in order: segmented on the spot if asked for later
+        if entry is None or entry[0] is not frame:
+            return None  # another frame object with the same index: its own pixels are segmented
+        try:
+            return entry[1].result()
+        except Exception as e:
+            raise PluginError(f"yolact: segmenting frame {frame.stamp_name} (index {frame.index}) on the worker thread failed: {type(e).__name__}: {e}") from e
+
+    def close(self) -> None:
+        """Stop the worker: frames not yet segmented are dropped, the one in progress is waited for."""
+        with self._lock:
+            self._closed = True
+            pool, self._pool = self._pool, None
+            pending, self._pending = self._pending, {}
+        for _, fut in pending.values():
+            fut.cancel()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    @hookimpl
+    def semslam_run_start(self, run) -> None:
+        with self._lock:
+            self._closed = False
+        self.compute_ms, self.frames_segmented = 0.0, 0
+
+    @hookimpl
+    def semslam_frame_read(self, frame) -> None:
+        self.submit(frame)
+
+    @hookimpl
+    def semslam_run_end(self, run) -> None:
+        self.close()
+
+    @hookimpl
+    def semslam_metrics(self, run) -> dict:
+        n = self.frames_segmented
+        return {"yolact": {"worker": self.cfg.worker, "network_ms_per_frame": round(self.compute_ms / n, 2) if n else None, "frames_segmented": n}}
 
     @hookimpl
     def semslam_segment(self, frame, ctx) -> list[Instance]:

@@ -1,0 +1,148 @@
+"""The per-instance mask fusion (plugins/fusion.py) on small crafted masks."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from semslam.config import FusionOptions, RunConfig
+from semslam.types import DynamicMask, Instance
+from semslam_plugins.fusion import fuse, fuse_instances, semslam_fuse_masks
+
+SHAPE = (60, 80)
+
+
+def box(y0, y1, x0, x1) -> np.ndarray:
+    m = np.zeros(SHAPE, bool)
+    m[y0:y1, x0:x1] = True
+    return m
+
+
+def inst(name: str, mask: np.ndarray, score: float = 0.9, source: str = "yolact") -> Instance:
+    ys, xs = np.nonzero(mask)
+    return Instance(0, name, score, mask, (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)), source)
+
+
+def run(motion: np.ndarray, instances: list[Instance], verdict: np.ndarray | None = None, depth=None, state=None, **opts) -> np.ndarray:
+    """Fuse a motion detector's mask with a segmenter's instances and its own verdict (by
+    default, as yolact makes it: its people and dogs)."""
+    if verdict is None:
+        verdict = np.zeros(SHAPE, bool)
+        for i in instances:
+            if i.class_name in ("person", "dog"):
+                verdict |= i.mask
+    masks = [DynamicMask("lk_vibe", motion), DynamicMask("yolact", verdict)]
+    out = fuse_instances(masks, instances, SHAPE, FusionOptions(**opts), depth, {"yolact"}, state)
+    assert out is not None and out.dtype == bool and out.shape == SHAPE
+    return out
+
+
+def test_person_without_motion_is_masked_whole():
+    person = box(5, 45, 10, 25)
+    out = run(np.zeros(SHAPE, bool), [inst("person", person)])
+    assert np.array_equal(out, person)
+
+
+def test_chair_with_motion_on_part_of_it_is_masked_whole():
+    chair = box(20, 50, 40, 70)  # 900 px
+    motion = box(20, 29, 40, 70)  # its top 30 %
+    assert np.array_equal(run(motion, [inst("chair", chair)], instance_overlap=0.25), chair)  # 30 % of it moves: the whole chair
+    half = box(20, 38, 40, 70)  # 60 %: over the default instance_overlap (0.5)
+    assert np.array_equal(run(half, [inst("chair", chair)]), chair)
+    assert np.array_equal(run(motion, [inst("chair", chair)]), np.zeros(SHAPE, bool))  # 30 % is under the default: static, its motion dropped
+
+
+def test_chair_without_motion_is_not_masked_and_its_noise_is_dropped():
+    chair = box(20, 50, 40, 70)
+    assert not run(np.zeros(SHAPE, bool), [inst("chair", chair)]).any()
+    speck = box(30, 33, 50, 53)  # 1 % of it: noise on a still chair
+    assert not run(speck, [inst("chair", chair)]).any()  # instance_veto drops it
+    assert np.array_equal(run(speck, [inst("chair", chair)], instance_veto=False), speck)
+
+
+def test_motion_outside_every_instance_passes_through():
+    chair = box(20, 50, 40, 70)
+    elsewhere = box(2, 10, 2, 30)  # something the segmenter does not know (a door, a panel)
+    out = run(elsewhere, [inst("chair", chair)])
+    assert np.array_equal(out, elsewhere)
+    low = inst("chair", box(0, 12, 0, 35), score=0.1)  # under instance_min_score: not judged, the motion passes over it
+    assert np.array_equal(run(elsewhere, [low]), elsewhere)
+
+
+def test_an_unsure_person_needs_motion():
+    person = box(5, 45, 10, 25)  # 600 px, not in the segmenter's own verdict (scoring too low for it)
+    empty = np.zeros(SHAPE, bool)
+    assert not run(empty, [inst("person", person, 0.35)], verdict=empty).any()
+    legs = box(30, 45, 10, 25)  # 37 % of it moves: over confirm_overlap (0.2)
+    assert np.array_equal(run(legs, [inst("person", person, 0.35)], verdict=empty), person)
+
+
+def test_a_dynamic_instance_is_filled_without_its_spill_onto_the_wall():
+    depth = np.full(SHAPE, 4.0, np.float32)  # a wall 4 m away
+    chair = box(20, 50, 40, 70)
+    depth[22:50, 42:68] = 1.5  # the chair, 1.5 m away; the mask's rim lies on the wall
+    out = run(box(20, 50, 40, 70), [inst("chair", chair)], depth=depth, instance_veto=True)
+    assert out[22:50, 42:68].all()
+    out = run(box(30, 45, 45, 65), [inst("chair", chair)], depth=depth)  # 300 of the 728 chair pixels move (41 %) ...
+    assert not out.any()  # ... under 0.5: static
+    out = run(box(22, 45, 42, 68), [inst("chair", chair)], depth=depth)  # 598 of 728 (82 %): the chair, not the wall rim
+    assert out[22:50, 42:68].all() and not out[20:22, 40:70].any() and not out[:, 40:42].any()
+
+
+def test_noisy_motion_is_no_evidence():
+    """With ``motion_trust`` set, motion that mostly lies away from the segmenter's movers is not
+    trusted: it neither makes a chair dynamic nor passes outside the instances, except right
+    beside a mover. By default (0) the motion is trusted and passes outside the instances."""
+    person = box(5, 45, 10, 25)
+    chair = box(20, 50, 40, 70)
+    noise = box(0, 60, 30, 80) | box(5, 45, 25, 27)  # the whole right side, and two columns beside the person
+    state: dict = {}
+    default = run(noise, [inst("person", person), inst("chair", chair)], state={})
+    assert (default & noise & ~chair & ~person).sum() == (noise & ~chair & ~person).sum()  # passes where no instance is judged static
+    out = run(noise, [inst("person", person), inst("chair", chair)], state=state, trust_min_px=100, motion_trust=0.9)
+    assert state["trust"] < 0.9
+    assert np.array_equal(out, person | box(5, 45, 25, 27) & box(0, 60, 0, 28))  # the person, and the motion within near_px (3) of it
+    trusting: dict = {}
+    out = run(box(5, 45, 10, 27), [inst("person", person)], state=trusting, trust_min_px=100, motion_trust=0.9)  # the motion is on the mover
+    assert trusting["trust"] >= 0.9 and np.array_equal(out, box(5, 45, 10, 27))
+    out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=trusting, trust_min_px=100, motion_trust=0.9)  # a later frame: the chair moves
+    assert np.array_equal(out, chair | box(2, 8, 2, 8))
+    out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=state, trust_min_px=100, motion_trust=0.9)  # the same, after the noise
+    assert not out.any()
+
+
+def test_without_instances_or_motion_the_union_as_before():
+    motion, seg = box(5, 15, 5, 15), box(20, 30, 40, 50)
+    masks = [DynamicMask("lk_vibe", motion), DynamicMask("yolact", seg)]
+    assert fuse_instances(masks[:1], [], SHAPE, FusionOptions(), None, {"yolact"}) is None  # no segmenter's mask
+    assert fuse_instances(masks[1:], [inst("person", seg)], SHAPE, FusionOptions(), None, {"yolact"}) is None  # no motion mask
+    assert np.array_equal(fuse(masks, SHAPE, 0.2), motion | seg)
+
+
+def _ctx(instances, detectors, fusion=None):
+    cfg = RunConfig(fusion=fusion or {})
+    run = SimpleNamespace(config=cfg, state={}, components={"detector": detectors})
+    return SimpleNamespace(run=run, instances=instances)
+
+
+class _Segmenter:
+    name = "yolact"
+
+    def semslam_segment(self, frame, ctx):  # what makes it a segmenter to the fuser
+        return []
+
+
+def test_the_hook_judges_instances_and_can_be_switched_off():
+    chair = box(20, 50, 40, 70)
+    speck = box(30, 33, 50, 53)
+    elsewhere = box(2, 10, 2, 30)
+    frame = SimpleNamespace(shape=SHAPE, depth=None)
+    masks = [DynamicMask("lk_vibe", speck | elsewhere), DynamicMask("yolact", np.zeros(SHAPE, bool))]
+    out = semslam_fuse_masks(frame=frame, masks=masks, ctx=_ctx([inst("chair", chair)], [object(), _Segmenter()]))
+    assert np.array_equal(out, elsewhere)  # the noise on the still chair dropped
+    off = semslam_fuse_masks(frame=frame, masks=masks, ctx=_ctx([inst("chair", chair)], [_Segmenter()], {"instances": False}))
+    assert np.array_equal(off, speck | elsewhere)  # the plain union
+    # a frame without instances: the segmenter is known from the run's components
+    alone = semslam_fuse_masks(frame=frame, masks=masks, ctx=_ctx([], [_Segmenter()]))
+    assert np.array_equal(alone, speck | elsewhere)
