@@ -29,7 +29,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from semslam.eval import MaskCounts  # noqa: E402
-from semslam_plugins.lk_vibe import KNNDetector, LKViBeDetector, MOG2Detector, PlainViBeDetector  # noqa: E402
+from semslam_plugins.lk_vibe import KNNDetector, LKViBeDetector, LKViBeRGBDDetector, MOG2Detector, PlainViBeDetector  # noqa: E402
 from semslam_plugins.lk_vibe.pan import pan_sequence  # noqa: E402
 
 
@@ -99,9 +99,9 @@ class _PyBGS:
 
 
 class _WithDepth:
-    """lk_vibe given the depth and intrinsics of each frame (PnP parallax check, depth veto)."""
+    """lk_vibe_rgbd given the depth and intrinsics of each frame (PnP parallax check, depth veto, depth growing)."""
 
-    def __init__(self, detector: LKViBeDetector) -> None:
+    def __init__(self, detector: LKViBeRGBDDetector) -> None:
         self.detector = detector
 
     def detect(self, rgb: np.ndarray, depth=None, intrinsics=None) -> np.ndarray:
@@ -112,9 +112,9 @@ def methods(args: argparse.Namespace, has_depth: bool) -> list[tuple[str, object
     out: list[tuple[str, object]] = []
     lk = {"process_scale": args.scale, **json.loads(args.lk_options)}
     if has_depth:
-        out.append(("lk_vibe, RGB-D", _WithDepth(LKViBeDetector(lk))))
+        out.append(("lk_vibe, RGB-D", _WithDepth(LKViBeRGBDDetector(lk))))
         # ViBe+ run on every frame although depth growing makes the mask (its masks in the recording)
-        out.append(("lk_vibe, RGB-D, run_vibe=always", _WithDepth(LKViBeDetector({**lk, "run_vibe": "always"}))))
+        out.append(("lk_vibe, RGB-D, run_vibe=always", _WithDepth(LKViBeRGBDDetector({**lk, "run_vibe": "always"}))))
     out += [
         ("lk_vibe, RGB only", LKViBeDetector(lk)),
         ("ViBe, no compensation", PlainViBeDetector({"process_scale": args.scale})),

@@ -31,7 +31,7 @@ from semslam_plugins.maps.metrics import render_result_folders
 log = logging.getLogger("bench_mapping")
 
 DEFAULT_SETS = ["none", "oracle", "gt_labels", "oracle,gt_labels"]
-OPTIONAL_SETS = ["lk_vibe,yolact"]
+OPTIONAL_SETS = ["lk_vibe_rgbd,yolact"]
 
 
 def available(sets: list[str]) -> list[str]:

@@ -8,7 +8,7 @@ Scenes (every frame is read or rendered once, then shared by all runs of the sce
 * ``people``   7-Scenes with synthetic people composited in (``SyntheticOptions.background``)
 
 The dynamic scenes run with each of ``--detectors`` (default ``none``, ``oracle``
-and ``lk_vibe`` when that detector is installed). ``--fills`` repeats the
+and ``lk_vibe_rgbd`` when that detector is installed). ``--fills`` repeats the
 ``oracle`` runs with each image fill of the backend's ``mask_fill`` option.
 
 Columns: ``ATE`` is the final (ORB-SLAM3 bundle-adjusted, keyframe-relative)
@@ -163,7 +163,7 @@ def corner_study(frames: int, feathers=(0, 8, 16)) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="7scenes,board,people")
-    ap.add_argument("--detectors", default=None, help="for the dynamic scenes (default: none,oracle and lk_vibe when installed)")
+    ap.add_argument("--detectors", default=None, help="for the dynamic scenes (default: none,oracle and lk_vibe_rgbd when installed)")
     ap.add_argument("--fills", default="blur", help="image fills for the oracle runs, comma separated (none, mean, blur, inpaint)")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--people", type=int, default=4, help="people composited into the 'people' scene")
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     from semslam.registry import Registry, get_plugin_manager
 
     installed = Registry(get_plugin_manager()).names("detector")
-    detectors = a.detectors.split(",") if a.detectors else ["none", "oracle"] + (["lk_vibe"] if "lk_vibe" in installed else [])
+    detectors = a.detectors.split(",") if a.detectors else ["none", "oracle"] + (["lk_vibe_rgbd"] if "lk_vibe_rgbd" in installed else [])
     fills = a.fills.split(",")
     a.cache.mkdir(parents=True, exist_ok=True)
     vocab = vocabulary(a.vocabulary, a.cache)

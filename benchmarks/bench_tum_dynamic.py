@@ -77,7 +77,7 @@ REFERENCES = (
     "[Dyna] Bescos et al., DynaSLAM: Tracking, Mapping and Inpainting in Dynamic Scenes, RA-L 2018 (arXiv:1806.05620), RGB-D table of ATE RMSE",
 )
 
-DEFAULT_DETECTORS = "none,lk_vibe,lk_vibe+yolact,dsslam,depth_check"
+DEFAULT_DETECTORS = "none,lk_vibe,lk_vibe_rgbd,lk_vibe_rgbd+yolact,dsslam,depth_check"
 DEFAULT_ODOMETRY = "open3d,kiss_icp,keyframe_graph"
 
 

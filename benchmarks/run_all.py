@@ -4,7 +4,7 @@ One command::
 
     python benchmarks/run_all.py              # 100 frames per configuration, 3000-frame memory run
     python benchmarks/run_all.py --quick      # 30 frames, 600-frame memory run (a smoke test of the suite)
-    python benchmarks/run_all.py --frames 200 --long-frames 0 --configs lk_vibe+kiss_icp+map_ply+rec
+    python benchmarks/run_all.py --frames 200 --long-frames 0 --configs lk_vibe_rgbd+kiss_icp+map_ply+rec
 
 Frames: a synthetic sequence (640x480, seed 0) is rendered once and exported as a TUM folder
 (``--data-dir`` keeps it between runs), so rendering is never timed; the shared 7-Scenes excerpt
@@ -35,7 +35,7 @@ Detectors are timed one at a time (each configuration runs a single detector), s
 that detector's cost.
 
 The memory run plays the exported frames forwards and backwards (downscaled to 320x240) for
-``--long-frames`` frames with recording on, once with ``lk_vibe + kiss_icp + map_ply`` and once
+``--long-frames`` frames with recording on, once with ``lk_vibe_rgbd + kiss_icp + map_ply`` and once
 with ground-truth poses instead of ``kiss_icp`` (odometry drift makes the looped map grow; true
 poses keep it bounded), and reports peak and current RSS and the map's size after each quarter.
 """
@@ -61,17 +61,17 @@ SEVEN_SCENES = SHARED / "7scenes_000-099"
 #: name -> (detectors, odometry, writers, recording)
 CONFIGS = {
     "none+open3d": ("none", "open3d", [], False),
-    "lk_vibe+open3d": ("lk_vibe", "open3d", [], False),
-    "lk_vibe+open3d+map_ply+rec": ("lk_vibe", "open3d", ["map_ply"], True),
-    "lk_vibe+kiss_icp+map_ply+rec": ("lk_vibe", "kiss_icp", ["map_ply"], True),
-    "lk_vibe+kiss_icp+map_ply": ("lk_vibe", "kiss_icp", ["map_ply"], False),
+    "lk_vibe_rgbd+open3d": ("lk_vibe_rgbd", "open3d", [], False),
+    "lk_vibe_rgbd+open3d+map_ply+rec": ("lk_vibe_rgbd", "open3d", ["map_ply"], True),
+    "lk_vibe_rgbd+kiss_icp+map_ply+rec": ("lk_vibe_rgbd", "kiss_icp", ["map_ply"], True),
+    "lk_vibe_rgbd+kiss_icp+map_ply": ("lk_vibe_rgbd", "kiss_icp", ["map_ply"], False),
     # memory runs only: ground-truth poses keep the looped map from growing with odometry drift
-    "lk_vibe+ground_truth+map_ply+rec": ("lk_vibe", "ground_truth", ["map_ply"], True),
+    "lk_vibe_rgbd+ground_truth+map_ply+rec": ("lk_vibe_rgbd", "ground_truth", ["map_ply"], True),
 }
 #: configurations the table shows by default
 TABLE_CONFIGS = [c for c in CONFIGS if "ground_truth" not in c]
 STAGES = ("read", "detect", "odometry", "mapping", "logging")
-LONG_CONFIGS = ("lk_vibe+kiss_icp+map_ply+rec", "lk_vibe+ground_truth+map_ply+rec")
+LONG_CONFIGS = ("lk_vibe_rgbd+kiss_icp+map_ply+rec", "lk_vibe_rgbd+ground_truth+map_ply+rec")
 
 
 # -- child side -------------------------------------------------------------------------------

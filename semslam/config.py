@@ -235,7 +235,7 @@ class RunConfig(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SEMSLAM_", env_nested_delimiter="__", extra="forbid", allow_inf_nan=False)
 
     source: str = "synthetic"  # a TUM folder, a bag, or "synthetic"
-    detectors: list[str] = Field(default_factory=lambda: ["lk_vibe"])  # dynamic detectors / segmenters
+    detectors: list[str] = Field(default_factory=lambda: ["lk_vibe_rgbd"])  # dynamic detectors / segmenters (the mask guard checks their fused mask: guard)
     odometry: str = "open3d"  # one odometry backend
     writers: list[str] = Field(default_factory=lambda: ["map_ply", "semantic_map", "tsdf_mesh", "objects"])  # map writers
     plugins: list[str] = Field(default_factory=list)  # extra plugin modules (dotted path or .py file)

@@ -35,7 +35,7 @@ def test_plugins_command_lists_builtins():
     r = runner.invoke(app, ["plugins", "--json"])
     assert r.exit_code == 0, r.output
     rows = {row["plugin"]: row for row in json.loads(r.output)}
-    assert "detector:lk_vibe" in rows["lk_vibe"]["components"]
+    assert {"detector:lk_vibe", "detector:lk_vibe_rgbd"} <= set(rows["lk_vibe"]["components"])
     assert "odometry:open3d" in rows["open3d_odometry"]["components"]
 
 

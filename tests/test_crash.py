@@ -25,7 +25,9 @@ from .conftest import REPO
 FRAMES = 60
 RUN = ["plane", "--plugin", "tests.plugins.probe", "--plugin", "tests.plugins.slow", "--detector", "probe", "--odometry", "probe_odometry", "--writers", "map_ply", "--frames", str(FRAMES)]
 #: a commit every 5 frames (the recording's batch), each frame 20 ms longer: a kill lands anywhere
-ENV = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="400", SEMSLAM_RECORDING__BATCH_FRAMES="5", SEMSLAM_TEST_FRAME_S="0.02")
+# the mask guard off: its track history and memory start again at a resume (README), and these
+# tests compare a resumed run's every figure with an uninterrupted one's
+ENV = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="400", SEMSLAM_RECORDING__BATCH_FRAMES="5", SEMSLAM_TEST_FRAME_S="0.02", SEMSLAM_GUARD__ENABLED="false")
 RGB = "world/camera/image/rgb"
 
 
@@ -88,7 +90,7 @@ def _check_complete(out: Path, ref: Path) -> None:
 @pytest.fixture
 def reference(tmp_path) -> Path:
     out = tmp_path / "reference"
-    base = build_config(source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, source_options={"frames": FRAMES})
+    base = build_config(source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, source_options={"frames": FRAMES}, guard={"enabled": False})
     assert runner.run(base).metrics["frames"] == FRAMES
     return out
 
@@ -125,7 +127,7 @@ def test_resume_after_a_kill_that_cut_the_journal_and_the_recording(tmp_path, re
     """A kill that cut the journal's last line and the recording's last message, before
     trajectory.tum and metrics.json were written: the resume rebuilds them from the journal."""
     out = tmp_path / "run"
-    cfg = dict(source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, recording={"batch_frames": 5})
+    cfg = dict(source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, recording={"batch_frames": 5}, guard={"enabled": False})
     runner.run(build_config(**cfg, source_options={"frames": 30}))
     lines = (out / "per_frame.jsonl").read_text().splitlines(keepends=True)
     (out / "per_frame.jsonl").write_text("".join(lines[:20]) + lines[20][: len(lines[20]) // 2])  # frame 20 cut

@@ -313,7 +313,7 @@ def test_ordinary_aliases_still_work(tmp_path):
 
 @pytest.mark.parametrize(
     "value,expected",
-    [("none", ["none"]), ("a,b", ["a", "b"]), (" a , b ,", ["a", "b"]), ('["a","b"]', ["a", "b"]), ("", ["lk_vibe"])],
+    [("none", ["none"]), ("a,b", ["a", "b"]), (" a , b ,", ["a", "b"]), ('["a","b"]', ["a", "b"]), ("", ["lk_vibe_rgbd"])],
 )
 def test_env_lists_as_users_write_them(value, expected):
     r = _cli("config", env={"SEMSLAM_DETECTORS": value})

@@ -36,7 +36,7 @@ RERUN = rerun_executable()
 SLOW = "tests.plugins.slow"
 PROBE = "tests.plugins.probe"
 #: the images a run records with the default detector
-IMAGES = ("world/camera/image/rgb", "world/camera/image/dynamic/lk_vibe", "world/camera/image/dynamic/fused", "world/camera/depth/image")
+IMAGES = ("world/camera/image/rgb", "world/camera/image/dynamic/lk_vibe_rgbd", "world/camera/image/dynamic/fused", "world/camera/depth/image")
 
 pytestmark = pytest.mark.skipif(RERUN is None, reason="needs the rerun executable")
 

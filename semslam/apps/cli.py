@@ -43,7 +43,7 @@ def _live_options(source: str, extra: list[str], spawn: bool, connect: bool, ser
 def run(
     ctx: typer.Context,
     source: str = typer.Argument("synthetic", help="A TUM RGB-D folder, a ROS bag, or 'synthetic' (the built-in sequence)."),
-    detector: Optional[str] = typer.Option(None, "--detector", "-d", help="Detector(s), comma separated, e.g. lk_vibe,yolact (default: lk_vibe)."),
+    detector: Optional[str] = typer.Option(None, "--detector", "-d", help="Detector(s), comma separated, e.g. lk_vibe_rgbd,yolact (default: lk_vibe_rgbd)."),
     odometry: Optional[str] = typer.Option(None, "--odometry", "-o", help="Odometry backend (default: open3d)."),
     writers: Optional[str] = typer.Option(None, "--writers", help="Map writers, comma separated (default: map_ply,semantic_map,tsdf_mesh,objects)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Results folder (default: a new folder under recordings/)."),
