@@ -90,7 +90,9 @@ def _check_complete(out: Path, ref: Path) -> None:
 @pytest.fixture
 def reference(tmp_path) -> Path:
     out = tmp_path / "reference"
-    base = build_config(source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, source_options={"frames": FRAMES}, guard={"enabled": False})
+    base = build_config(
+        source="plane", plugins=["tests.plugins.probe"], detectors=["probe"], odometry="probe_odometry", writers=["map_ply"], out=out, source_options={"frames": FRAMES}, guard={"enabled": False}
+    )
     assert runner.run(base).metrics["frames"] == FRAMES
     return out
 
