@@ -160,6 +160,9 @@ class MotionTracker:
         h, w = rgb.shape[:2]
         size = (max(8, int(round(w * o.scale))), max(8, int(round(h * o.scale))))
         if self.size != size or self.K is None:
+            if self.size is not None:  # the frame size changed: the tracks start again, the pose goes on
+                pose = self.pose
+                self.reset(pose)
             self.size = size
             self.K = intrinsics.scaled(*size)
         grey = cv2.cvtColor(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)

@@ -81,6 +81,17 @@ def f1(mask: np.ndarray, gt: np.ndarray) -> float:
 # -- the motion ---------------------------------------------------------------------------------
 
 
+def test_a_change_of_frame_size_restarts_the_tracks():
+    tr = MotionTracker()
+    for f in sequence(3):
+        tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose)
+    small = render(0.03, -0.54, index=3)
+    rgb, depth = cv2.resize(small.rgb, (W // 2, H // 2)), cv2.resize(small.depth, (W // 2, H // 2), interpolation=cv2.INTER_NEAREST)
+    m = tr.track(3, rgb, depth, K.scaled(W // 2, H // 2), small.gt_pose)
+    assert not m.ok and m.tracked == 0 and tr.size == (W // 4, H // 4)
+    np.testing.assert_allclose(m.pose[:3, 3], tr.pose[:3, 3])
+
+
 def test_kabsch_recovers_a_rigid_transform():
     rng = np.random.default_rng(0)
     Q = rng.normal(size=(30, 3))
