@@ -33,8 +33,13 @@ PIXEL_STD_RGB = (58.40, 57.12, 57.38)
 class YolactArch:
     """Everything needed to rebuild a network; stored inside semslam checkpoints.
 
-    ``block`` is ``bottleneck`` (ResNet-50/101, expansion 4, stride on conv2)
-    or ``basic`` (two 3x3 convolutions, expansion 1: the slim CPU variant).
+    ``block`` is ``bottleneck`` (ResNet-50/101, expansion 4, stride on conv2),
+    ``basic`` (two 3x3 convolutions, expansion 1: the slim CPU variant) or ``mbconv``
+    (the EfficientNet-Lite0 backbone of :mod:`semslam_plugins.yolact.efficientnet`, whose
+    stage layout is fixed: ``layers`` and ``widths`` are then its block counts per stage and
+    the channels of C2..C5, informational). Every variant takes the same normalised input
+    (:data:`PIXEL_MEAN_RGB`, :data:`PIXEL_STD_RGB`); the EfficientNet trunk converts it to
+    the normalisation of its ImageNet weights itself.
     """
 
     variant: str = "resnet101"
@@ -95,12 +100,17 @@ def small(class_names=SEMSLAM_THING_CLASSES, input_size: int = 320) -> YolactArc
 
     Unlike the official models it has rectangular anchors (:data:`SMALL_ASPECT_RATIOS`).
     """
+    return _slim("small", "basic", [2, 2, 2, 2], [24, 48, 96, 192], 24, class_names, input_size)
+
+
+def _slim(variant: str, block: str, layers: list[int], widths: list[int], stem: int, class_names, input_size: int) -> YolactArch:
+    """A CPU-sized variant: FPN 64, protonet 48, rectangular anchors (:data:`SMALL_ASPECT_RATIOS`)."""
     return YolactArch(
-        variant="small",
-        block="basic",
-        layers=[2, 2, 2, 2],
-        widths=[24, 48, 96, 192],
-        stem_channels=24,
+        variant=variant,
+        block=block,
+        layers=list(layers),
+        widths=list(widths),
+        stem_channels=stem,
         fpn_channels=64,
         proto_channels=48,
         class_names=list(class_names),
@@ -110,11 +120,24 @@ def small(class_names=SEMSLAM_THING_CLASSES, input_size: int = 320) -> YolactArc
     )
 
 
-VARIANTS = {"resnet101": resnet101, "resnet50": resnet50, "small": small}
+#: EfficientNet-Lite0's outputs C2..C5 (strides 4, 8, 16, 32); the FPN takes C3..C5
+EFFNET_LITE0_CHANNELS = [24, 40, 112, 320]
+#: the normalisation of the EfficientNet-Lite ImageNet weights: ``(rgb - 127) / 128``
+LITE_MEAN_RGB = (127.0, 127.0, 127.0)
+LITE_STD_RGB = (128.0, 128.0, 128.0)
+
+
+def effnet_lite0(class_names=SEMSLAM_THING_CLASSES, input_size: int = 320) -> YolactArch:
+    """EfficientNet-Lite0 (ImageNet-pretrained, 3.4 M trunk parameters) with the small
+    variant's FPN 64, protonet 48 and rectangular anchors (:data:`SMALL_ASPECT_RATIOS`)."""
+    return _slim("effnet_lite0", "mbconv", [1, 2, 2, 3, 3, 4, 1], EFFNET_LITE0_CHANNELS, 32, class_names, input_size)
+
+
+VARIANTS = {"resnet101": resnet101, "resnet50": resnet50, "small": small, "effnet_lite0": effnet_lite0}
 
 
 def make_arch(variant: str, class_names=None, input_size: int | None = None) -> YolactArch:
-    """Architecture for a variant name (``small``, ``resnet50``, ``resnet101``)."""
+    """Architecture for a variant name (``small``, ``effnet_lite0``, ``resnet50``, ``resnet101``)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown YOLACT variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     arch = VARIANTS[variant]() if class_names is None else VARIANTS[variant](class_names)

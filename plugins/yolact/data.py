@@ -145,6 +145,30 @@ class AugmentOptions:
     hue_deg: float = 9.0
     noise_sigma: float = 6.0  # Gaussian pixel noise (max sigma)
     min_box_px: float = 4.0  # drop instances narrower/shorter than this after augmentation
+    blur: float = 0.0  # probability of a Gaussian or horizontal / vertical motion blur
+    grey: float = 0.0  # probability of a greyscale image
+    jpeg: float = 0.0  # probability of a JPEG re-encoding at quality 30-90
+    channel_gain: float = 0.0  # per-channel gain in [1 - g, 1 + g] (white balance), half the time
+
+    @classmethod
+    def strong(cls) -> AugmentOptions:
+        """Stronger photometric and geometric augmentation (``--augment strong``): zoom 0.45-2.2 (a
+        zoom-in crops, cutting instances at the border), more stretch and rotation, larger colour
+        changes, white balance, blur, greyscale and JPEG artefacts."""
+        return cls(
+            zoom=(0.45, 2.2),
+            stretch=0.35,
+            rotate_deg=15.0,
+            brightness=48.0,
+            contrast=(0.55, 1.45),
+            saturation=(0.4, 1.6),
+            hue_deg=18.0,
+            noise_sigma=10.0,
+            blur=0.3,
+            grey=0.05,
+            jpeg=0.3,
+            channel_gain=0.2,
+        )
 
 
 def _photometric(img: np.ndarray, rng: np.random.Generator, o: AugmentOptions) -> np.ndarray:
@@ -159,8 +183,24 @@ def _photometric(img: np.ndarray, rng: np.random.Generator, o: AugmentOptions) -
         hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(*o.saturation), 0, 255)
         hsv[..., 0] = (hsv[..., 0] + rng.uniform(-o.hue_deg, o.hue_deg) / 2.0) % 180.0
         x = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
+    if o.channel_gain > 0 and rng.random() < 0.5:
+        x *= rng.uniform(1 - o.channel_gain, 1 + o.channel_gain, 3).astype(np.float32)
+    if o.grey > 0 and rng.random() < o.grey:
+        x[:] = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
+    if o.blur > 0 and rng.random() < o.blur:
+        k = int(rng.integers(1, 4)) * 2 + 1
+        if rng.random() < 0.5:
+            x = cv2.GaussianBlur(x, (k, k), 0)
+        else:
+            kern = np.zeros((k, k), np.float32)
+            kern[k // 2, :] = 1.0 / k
+            x = cv2.filter2D(x, -1, kern if rng.random() < 0.5 else kern.T)
     if rng.random() < 0.5:
         x += rng.normal(0.0, rng.uniform(0, o.noise_sigma), x.shape).astype(np.float32)
+    if o.jpeg > 0 and rng.random() < o.jpeg:
+        ok, buf = cv2.imencode(".jpg", np.clip(x, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(30, 91))])
+        if ok:
+            x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32)
     return np.clip(x, 0, 255).astype(np.uint8)
 
 

@@ -30,6 +30,8 @@ from semslam_plugins.yolact.model import Yolact
 log = logging.getLogger(__name__)
 
 THRESHOLDS = tuple(np.round(np.arange(0.05, 1.0, 0.05), 2).tolist())
+#: score thresholds of the pixel F1 (0.15: the detector's ``score_threshold``, 0.4: its ``moving_min_score``)
+F1_THRESHOLDS = (0.15, 0.3, 0.4, 0.5)
 
 
 @dataclass
@@ -146,6 +148,43 @@ def pr_sweep(per_image: list[_Image], cat_ids: list[int], thresholds=THRESHOLDS,
     return out
 
 
+def _union_area(rles: list[dict]) -> tuple[dict | None, int]:
+    if not rles:
+        return None, 0
+    u = mask_utils.merge(rles) if len(rles) > 1 else rles[0]
+    return u, int(mask_utils.area(u))
+
+
+def pixel_f1(per_image: list[_Image], cat_ids: list[int], thresholds=F1_THRESHOLDS) -> dict[str, dict[str, dict[str, float]]]:
+    """Pixel precision, recall and F1 of a class's mask (the union of its detections scoring at
+    least the threshold) against the union of its ground truth, pixels summed over all images;
+    per category id (with ground truth) and threshold."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for c in cat_ids:
+        tp = {t: 0 for t in thresholds}
+        fp = dict(tp)
+        fn = dict(tp)
+        any_gt = False
+        for im in per_image:
+            g, ga = _union_area([r for cc, r in im.gt if cc == c])
+            any_gt |= ga > 0
+            for t in thresholds:
+                d, da = _union_area([r for cc, s, r in im.det if cc == c and s >= t])
+                inter = int(mask_utils.area(mask_utils.merge([d, g], intersect=True))) if d is not None and g is not None else 0
+                tp[t] += inter
+                fp[t] += da - inter
+                fn[t] += ga - inter
+        if not any_gt:
+            continue
+        res = {}
+        for t in thresholds:
+            p = tp[t] / (tp[t] + fp[t]) if tp[t] + fp[t] else 1.0
+            r = tp[t] / (tp[t] + fn[t]) if tp[t] + fn[t] else 0.0
+            res[f"{t:g}"] = {"precision": p, "recall": r, "f1": 2 * p * r / (p + r) if p + r else 0.0}
+        out[str(c)] = res
+    return out
+
+
 def plot_pr(curves: dict[str, list[dict[str, float]]], names: dict[str, str], path: Path, title: str = "YOLACT precision-recall") -> Path:
     import matplotlib
 
@@ -186,8 +225,12 @@ def evaluate(
     indices: list[int] | None = None,
     opts: DetectOptions | None = None,
     progress: Callable[[int, int], None] | None = None,
+    f1_thresholds: tuple[float, ...] = F1_THRESHOLDS,
 ) -> dict[str, Any]:
-    """Evaluate ``model`` on a COCO folder; with ``out_dir``, write ``metrics.json`` and ``pr_curve.png``."""
+    """Evaluate ``model`` on a COCO folder; with ``out_dir``, write ``metrics.json`` and ``pr_curve.png``.
+
+    ``metrics["pixel_f1"][class][f"{t:g}"]`` is the class's pixel precision / recall / F1 at each
+    score threshold of ``f1_thresholds`` (:func:`pixel_f1`)."""
     index = CocoIndex(data_dir)
     idx = list(range(len(index))) if indices is None else list(indices)
     if not idx:
@@ -215,6 +258,7 @@ def evaluate(
     curves = pr_sweep(per_image, cat_ids)
     names = {str(c): n for c, n in zip(cat_ids, index.class_names)} | {"all": "all classes"}
     metrics["pr_curve"] = {names[k]: v for k, v in curves.items()}
+    metrics["pixel_f1"] = {names[k]: v for k, v in pixel_f1(per_image, cat_ids, f1_thresholds).items()}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""The YOLACT network: ResNet backbone, FPN, protonet, shared prediction head, priors.
+"""The YOLACT network: ResNet (or EfficientNet-Lite0) backbone, FPN, protonet, shared prediction head, priors.
 
 Module names follow the official implementation so that its checkpoints
 (``yolact_base_54_800000.pth``, ``yolact_resnet50_54_800000.pth``) load with
@@ -212,7 +212,12 @@ class Yolact(nn.Module):
     def __init__(self, arch: YolactArch) -> None:
         super().__init__()
         self.arch = arch
-        self.backbone = ResNetBackbone(arch)
+        if arch.block == "mbconv":
+            from semslam_plugins.yolact.efficientnet import EfficientNetLite0Backbone
+
+            self.backbone: nn.Module = EfficientNetLite0Backbone()
+        else:
+            self.backbone = ResNetBackbone(arch)
         self.fpn = FPN(arch.stage_channels[1:], arch.fpn_channels)
         self.proto_net = make_protonet(arch.fpn_channels, arch.proto_channels, arch.num_prototypes)
         n_anchors = len(arch.aspect_ratios)
@@ -262,7 +267,12 @@ class Yolact(nn.Module):
             nn.init.normal_(layer.weight, std=0.01)
         conf_b = head.conf_layer.bias.data.view(len(self.arch.aspect_ratios), -1)
         conf_b[:, 0] = math.log(self.arch.num_classes * 99.0)  # background prior ~0.99
-        for blocks in self.backbone.layers:  # zero-init the last BN of each residual branch
+        if self.arch.block == "mbconv":
+            # the ImageNet trunk's C3..C5 (linear projections) have a std of 3-8 on real images
+            # against ~0.6 of the slim ResNet: start the FPN's laterals 10x smaller to match
+            for lat in self.fpn.lat_layers:
+                lat.weight.data.mul_(0.1)
+        for blocks in getattr(self.backbone, "layers", []):  # zero-init the last BN of each residual branch
             for blk in blocks:
                 last = blk.bn3 if isinstance(blk, Bottleneck) else blk.bn2
                 nn.init.zeros_(last.weight)

@@ -22,23 +22,13 @@ from typing import Any
 
 import torch
 
-from semslam import PluginError
 from semslam_plugins.yolact.config import COCO_CLASSES, YolactArch
+from semslam_plugins.yolact.keys import WeightsError, check_keys
 from semslam_plugins.yolact.model import NUM_DOWNSAMPLE, Yolact
 
 log = logging.getLogger(__name__)
 
 FORMAT = "semslam-yolact"
-_OPTIONAL_SUFFIX = ".num_batches_tracked"  # absent from some older checkpoints; harmless either way
-
-
-class WeightsError(PluginError):
-    """A YOLACT weights file is missing, unreadable or does not match the network."""
-
-
-def _list(keys: list[str], limit: int = 12) -> str:
-    shown = ", ".join(keys[:limit])
-    return shown + (f", ... ({len(keys) - limit} more)" if len(keys) > limit else "")
 
 
 def infer_arch(state: dict[str, torch.Tensor], input_size: int | None = None) -> YolactArch:
@@ -107,19 +97,7 @@ def _clean_official(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 def check_state_dict(model: Yolact, state: dict[str, torch.Tensor], source: str) -> None:
     """Raise :class:`WeightsError` naming ``source`` unless ``state`` matches ``model`` key for key and shape for shape."""
-    expected = model.state_dict()
-    missing = sorted(k for k in expected if k not in state and not k.endswith(_OPTIONAL_SUFFIX))
-    unexpected = sorted(k for k in state if k not in expected)
-    mismatched = sorted(f"{k} (file {tuple(state[k].shape)}, model {tuple(expected[k].shape)})" for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape))
-    if missing or unexpected or mismatched:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} missing key(s): {_list(missing)}")
-        if unexpected:
-            parts.append(f"{len(unexpected)} unexpected key(s): {_list(unexpected)}")
-        if mismatched:
-            parts.append(f"{len(mismatched)} shape mismatch(es): {_list(mismatched)}")
-        raise WeightsError(f"{source}: weights do not fit YOLACT {model.arch.variant}:\n  " + "\n  ".join(parts))
+    check_keys(model.state_dict(), state, source, f"YOLACT {model.arch.variant}")
 
 
 def load_state_strict(model: Yolact, state: dict[str, torch.Tensor], source: str) -> None:
