@@ -157,7 +157,6 @@ class MaskGuard:
         cover = np.bincount(labels[P], minlength=nl)
         cover[0] = 0
         structure = areas > o.structure_fraction * total
-        # memory: last frame's mask moved into this frame
         # the motion evidence reaches this far: a segment is filled when the proposal and the
         # surroundings of its moving tracks cover enough of it, else only those parts are kept
         E = np.zeros(P.shape, np.uint8)
@@ -166,6 +165,7 @@ class MaskGuard:
             r = max(1, int(round(o.evidence_px * f)))
             E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         S = P | (E > 0)
+        # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
         if C.any() and S.any():
@@ -290,9 +290,9 @@ class MaskGuard:
         full = proposal.shape
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
-        # memory for the next frame: pixels with active evidence restart their count
-        # the memory counts a pixel as seen moving where the proposal or a moving track's
-        # surroundings claimed it, not where a fill only extended the claim
+        # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
+        # where the proposal or a moving track's surroundings claimed it, not where a fill only
+        # extended the claim
         evidence = final_small & S
         new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
