@@ -31,7 +31,8 @@ standing on the floor joins it) — is filled only on strong evidence: ``strong_
 off the camera motion, ``strong_share`` of its tracks (a large flat mover); so is a segment
 that the proposal did not touch. A mask from a detector that declares ``exact_mask = True`` (``oracle``: the
 ground truth) is not checked. Every decision is counted per frame (``ctx.metrics``,
-``guard/...``), summed into ``metrics.json`` and logged under ``guard/``.
+``guard/...``), summed into ``metrics.json`` and logged (``metrics/guard/...`` scalars, masks
+under ``world/camera/image/guard/``).
 """
 
 from __future__ import annotations

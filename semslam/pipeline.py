@@ -612,7 +612,8 @@ def _mask_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
 
 def _log_guard(ctx: FrameContext, decision) -> None:
     """The guard's decisions for one frame: counted in ``ctx.metrics`` (``guard/<counter>``,
-    summed into ``metrics.json``) and logged as masks and scalars under ``guard/``."""
+    summed into ``metrics.json``; the recorder logs them as ``metrics/guard/...`` scalars), and
+    the released and added pixels logged as masks under :data:`GUARD_MASKS`."""
     if not decision.checked:
         return
     for k in COUNTERS:
@@ -628,9 +629,6 @@ def _log_guard(ctx: FrameContext, decision) -> None:
             lg.mask(f"{GUARD_MASKS}/released", decision.released, label="released", color=(40, 200, 255))
         if decision.added is not None:
             lg.mask(f"{GUARD_MASKS}/added", decision.added, label="added", color=(255, 160, 0))
-    if lg.wants("guard/"):
-        for k in (*COUNTERS, "static_share", "support_loss"):
-            lg.scalar(f"guard/{k}", ctx.metrics[f"guard/{k}"])
 
 
 def _pose_gap(ctx: FrameContext, prev: np.ndarray, cur: np.ndarray) -> None:

@@ -237,3 +237,26 @@ def test_the_pipeline_counts_and_logs_the_guard(tmp_path):
     for dets, enabled in ((["lk_vibe"], False), (["none"], True), (["oracle"], True)):
         cfg2 = cfg.model_copy(update={"detectors": dets, "guard": GuardOptions(enabled=enabled), "out": str(tmp_path / f"{dets[0]}-{enabled}")})
         assert Pipeline(cfg2).guard is None
+
+
+def test_the_recording_holds_the_guard_masks_and_scalars(tmp_path):
+    """A real recording read back: the released / added masks on the camera image (every
+    ``intermediates_every`` frames) and the per-frame counters as ``metrics/guard/...``."""
+    from semslam import runner
+    from semslam.recording import read_entities, read_images
+    from semslam.recording.series import read_recording_series
+
+    cfg = RunConfig(
+        source="synthetic", detectors=["lk_vibe"], writers=[], out=str(tmp_path / "rec"), source_options={"frames": 8}, synthetic={"width": 320, "height": 240}, recording={"intermediates_every": 1}
+    )
+    s = runner.run(cfg)
+    rrd = s.out_dir / "recording.rrd"
+    ents = read_entities(rrd)
+    assert {"world/camera/image/guard/released", "world/camera/image/guard/added"} <= set(ents)
+    added = read_images(rrd, "world/camera/image/guard/added")
+    assert len(added) == 8 and all(m.shape == (240, 320) for m in added.values())
+    series = read_recording_series(rrd)
+    for k in ("filled", "released", "held", "static_share", "support_loss"):
+        v = series[f"metrics/guard/{k}"].values
+        assert len(v) == 8 and np.all(np.isfinite(v))
+    assert sum(series["metrics/guard/filled"].values) == s.metrics["guard"]["filled"]
