@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from semslam.motion import CameraMotion, MotionOptions, MotionTracker
+from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
 COUNTERS = ("filled", "released", "held", "floor_released", "support_released")
@@ -314,15 +314,12 @@ class MaskGuard:
         vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
         if not len(vs):
             return C, hold, seen
-        z = self._prev_depth[vs, us].astype(np.float64)
-        X = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], 1)
+        X, _ = lift(np.stack([us, vs], 1).astype(np.float64), self._prev_depth, K, 0.0, np.inf)
         Tc = np.linalg.inv(motion.T_prev_cur)
-        Y = X @ Tc[:3, :3].T + Tc[:3, 3]
-        zz = np.where(Y[:, 2] > 1e-3, Y[:, 2], np.nan)
-        u = np.rint(K.fx * Y[:, 0] / zz + K.cx)
-        v = np.rint(K.fy * Y[:, 1] / zz + K.cy)
+        u, v, front = project(X @ Tc[:3, :3].T + Tc[:3, 3], K)
+        u, v = np.rint(u), np.rint(v)
         h, w = depth.shape
-        ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
         u, v, hv, sv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]], self._prev_seen[vs[ok], us[ok]]
         C[v, u] = True
         hold[v, u] = hv

@@ -125,6 +125,15 @@ def lift(uv: np.ndarray, depth: np.ndarray, K: Intrinsics, dmin: float, dmax: fl
     return X, ok
 
 
+def project(Y: np.ndarray, K: Intrinsics, z_min: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel positions ``u, v`` of camera-frame points ``Y`` (``(..., 3)``) and whether each lies
+    in front of the camera (``z > z_min``; the others are projected as if at ``z_min``)."""
+    z = Y[..., 2]
+    front = z > z_min
+    zs = np.where(front, z, z_min)
+    return K.fx * Y[..., 0] / zs + K.cx, K.fy * Y[..., 1] / zs + K.cy, front
+
+
 def _small_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (depth.shape[1], depth.shape[0]) == size:
         return depth
@@ -273,10 +282,7 @@ class MotionTracker:
     def _reprojection_error(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
         """Each previous point's distance (processing px) from its track under T_prev_cur ``T``."""
         Tinv = np.linalg.inv(T)
-        Y = X0 @ Tinv[:3, :3].T + Tinv[:3, 3]
-        z = np.where(Y[:, 2] > 1e-3, Y[:, 2], 1e-3)
-        u = self.K.fx * Y[:, 0] / z + self.K.cx
-        v = self.K.fy * Y[:, 1] / z + self.K.cy
+        u, v, _ = project(X0 @ Tinv[:3, :3].T + Tinv[:3, 3], self.K)
         return np.hypot(u - uv1[:, 0], v - uv1[:, 1])
 
     def _refine_pnp(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
@@ -302,12 +308,9 @@ class MotionTracker:
         R, t = Ts[:, :3, :3], Ts[:, :3, 3]
         # previous points in the current camera: R^T (X0 - t), as one batched product
         Xp = np.matmul((X0[None, :, :] - t[:, None, :]).astype(np.float32), R.astype(np.float32))
-        z = Xp[..., 2]
-        zs = np.where(z > 1e-3, z, 1e-3)
-        u = K.fx * Xp[..., 0] / zs + K.cx
-        v = K.fy * Xp[..., 1] / zs + K.cy
+        u, v, front = project(Xp, K)
         e2 = (u - uv1[None, :, 0]) ** 2 + (v - uv1[None, :, 1]) ** 2
-        good = (e2 < o.inlier_px**2) & (z > 1e-3) & ok0[None]
+        good = (e2 < o.inlier_px**2) & front & ok0[None]
         diff = Xp - X1[None].astype(np.float32)
         d3 = (diff * diff).sum(2)
         tol = o.inlier_abs_m + o.inlier_rel * X1[None, :, 2]
@@ -353,12 +356,8 @@ class MotionTracker:
                 continue
             X, ok = lift(hist[sel, k], d_k, K, o.depth_min, o.depth_max)
             T = np.linalg.inv(pose) @ pose_k  # current camera <- camera k + 1 frames back
-            Y = X @ T[:3, :3].T + T[:3, 3]
-            z = Y[:, 2]
-            good = ok & (z > 1e-3)
-            zs = np.where(good, z, 1.0)
-            u = K.fx * Y[:, 0] / zs + K.cx
-            v = K.fy * Y[:, 1] / zs + K.cy
+            u, v, front = project(X @ T[:3, :3].T + T[:3, 3], K)
+            good = ok & front
             e2 = (u - uv[sel, 0]) ** 2 + (v - uv[sel, 1]) ** 2
             out[sel[good & (e2 > o.baseline_px**2)]] = True
         return out
