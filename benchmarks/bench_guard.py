@@ -1,11 +1,12 @@
 """Per-frame cost of dynamic rejection on one core: a detector, the mask-blind motion and the mask guard.
 
 For each detector set the frames of a sequence (640 x 480 by default) are read first, then each
-frame goes through the detectors (``detect``), the motion estimate (``motion``, semslam.motion)
-and the guard's check (``guard``, semslam.guard), one thread for OpenCV and BLAS. Printed: the
-median and 90th percentile of each part and of their sum, in CPU milliseconds of the thread
-(``time.thread_time``: what a frame costs the core, whatever else the machine runs), the first
-``--skip`` frames left out.
+frame goes through the motion estimate (``motion``, semslam.motion), the detectors (``detect``)
+and the guard's check (``guard``, semslam.guard), one thread for OpenCV and BLAS. A detector
+that takes the motion (``lk_vibe_rgbd``: its tracks and rigid motion, ``shared_motion``) gets
+it, as in the pipeline. Printed: the median and 90th percentile of each part and of their sum,
+in CPU milliseconds of the thread (``time.thread_time``: what a frame costs the core, whatever
+else the machine runs), the first ``--skip`` frames left out.
 
 Examples::
 
@@ -16,6 +17,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import statistics
 import sys
@@ -58,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for dets in [d.split("+") for d in a.detectors.split(",") if d]:
         detectors = [reg.create("detector", d, cfg.component_options(d)) for d in dets]
+        sharing = ["motion" in inspect.signature(d.detect).parameters for d in detectors]  # lk_vibe_rgbd takes the motion's tracks, as in the pipeline
         guard = MaskGuard(cfg.guard)
         parts: dict[str, list[float]] = {"detect": [], "motion": [], "guard": [], "total": []}
         for i, f in enumerate(frames):
@@ -65,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             m = guard.observe(f, f.gt_pose if f.gt_pose is not None else np.eye(4))
             t1 = time.thread_time()
             mask = np.zeros(f.shape, bool)
-            for d in detectors:
-                mask |= d.detect(f.rgb, f.depth, f.intrinsics)
+            for d, shares in zip(detectors, sharing):
+                mask |= d.detect(f.rgb, f.depth, f.intrinsics, m) if shares else d.detect(f.rgb, f.depth, f.intrinsics)
             t2 = time.thread_time()
             guard.check(f, mask, m)
             t3 = time.thread_time()

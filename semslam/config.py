@@ -162,6 +162,8 @@ class GuardOptions(_Model):
     static_share: float = Field(0.85, ge=0, le=1)  # ... this share on the camera motion is static: its mask is released
     confirm_frames: int = Field(2, ge=1)  # a track counts as static evidence once on the camera motion this many frames in a row
     memory: bool = True  # carry the final mask into the next frame
+    continue_fill: bool = True  # a segment dynamic in the last frame (its carried mask covers the fill share) stays dynamic whole ...
+    continue_cover: float = Field(0.2, ge=0, le=1)  # ... while the proposal covers more than this share of it and none of its tracks is confirmed static (chosen on the tuning set)
     release_frames: int = Field(30, ge=1)  # a carried segment is released after this many frames without motion evidence
     hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried ...
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)

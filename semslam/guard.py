@@ -169,6 +169,11 @@ class MaskGuard:
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
+        # a segment the last frame's mask covered (fill share) that the proposal still covers in
+        # part stays dynamic whole: a flat mover's interior, which looks static to the detectors
+        # (it lies where the mover's own surface was), does not drop out while its edges are seen
+        was_dyn = C & (hold < o.release_frames) & (seen >= 1)
+        kept_before = np.bincount(labels[was_dyn], minlength=nl) >= o.fill * np.maximum(areas, 1) if o.continue_fill else np.zeros(nl, bool)
         if C.any() and S.any():
             # a mover still in evidence needs no memory: the memory would only add the trail of
             # where it was; it is kept for carried pieces that the current evidence left
@@ -194,11 +199,14 @@ class MaskGuard:
             n_free = n_free_c = np.zeros(nl, int)
         fillable = n_free < o.static_tracks
         reach = np.bincount(labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1)
-        claimed = moving | (proposed & ~static_ok)
+        # the fill's hysteresis: still covered for continue_cover by the proposal, no track on it confirmed static
+        n_in_inner = np.bincount(tl[confirmed & ~near_edge], minlength=nl)  # tracks on an occluding edge say little about either side
+        continued = kept_before & (cover > o.continue_cover * np.maximum(areas, 1)) & ~static_ok & (n_in_inner == 0)
+        claimed = moving | (proposed & ~static_ok) | continued
         # strong track evidence (many tracks, nearly all off the camera motion) makes a segment
         # dynamic whatever its size and whether the proposal saw it: a large flat mover
         strong = (n_out >= o.strong_tracks) & (n_out >= o.strong_share * np.maximum(n, 1))
-        active = fillable & ((~structure & touched & reach & claimed) | strong)
+        active = fillable & ((~structure & touched & (reach | continued) & claimed) | strong)
         local = ~structure & ~active & ~static_ok & moving  # moving, but the evidence covers only part of it
         # what the memory carries is released where background shows through: tracks inside it
         # that follow the camera motion and never moved (a paused mover's own tracks moved a

@@ -30,7 +30,7 @@ def _texture(seed: int, size: int = 1024) -> np.ndarray:
 WALL_TEX, PANEL_TEX = _texture(1), _texture(2)
 
 
-def render(cam_x: float, panel_x: float | None, panel_w: float = 0.6, panel_h: float = 0.8, index: int = 0) -> Frame:
+def render(cam_x: float, panel_x: float | None, panel_w: float = 0.6, panel_h: float = 0.8, index: int = 0, panel_tex: np.ndarray = PANEL_TEX) -> Frame:
     """The wall at WALL_Z and (when ``panel_x`` is given) a panel of panel_w x panel_h metres at
     PANEL_Z whose left edge is at world x ``panel_x``; the camera at (cam_x, 0, 0) looking along +z."""
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
@@ -44,7 +44,7 @@ def render(cam_x: float, panel_x: float | None, panel_w: float = 0.6, panel_h: f
         X, Y = rx * PANEL_Z + cam_x, ry * PANEL_Z
         gt = (X >= panel_x) & (X < panel_x + panel_w) & (np.abs(Y) < panel_h / 2)
         px, py = (X - panel_x) * 400 + 100, Y * 400 + 512  # the panel's texture moves with it
-        prgb = cv2.remap(PANEL_TEX, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        prgb = cv2.remap(panel_tex, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         rgb[gt] = prgb[gt]
         depth[gt] = PANEL_Z
     pose = np.eye(4)
@@ -52,12 +52,12 @@ def render(cam_x: float, panel_x: float | None, panel_w: float = 0.6, panel_h: f
     return Frame(index, index / 30.0, np.ascontiguousarray(rgb), depth, K, gt_pose=pose, gt_dynamic=gt)
 
 
-def sequence(n: int, cam_step: float = 0.01, panel_step: float = 0.02, pause_from: int | None = None) -> list[Frame]:
+def sequence(n: int, cam_step: float = 0.01, panel_step: float = 0.02, pause_from: int | None = None, panel_tex: np.ndarray = PANEL_TEX) -> list[Frame]:
     frames = []
     x = -0.6
     for i in range(n):
         moving = pause_from is None or i < pause_from
-        frames.append(render(i * cam_step, x, index=i))
+        frames.append(render(i * cam_step, x, index=i, panel_tex=panel_tex))
         if moving:
             x += panel_step
     return frames
@@ -152,6 +152,36 @@ def test_a_sliding_panel_is_masked_whole_not_along_its_edge():
     assert before < 0.35 and after > 0.9
     assert sum(d.counts["filled"] for d in decisions) >= len(later)
     assert all(d.added is not None and d.added.any() for d in decisions[4:])
+
+
+def edges(frame: Frame, width_px: int = 12) -> np.ndarray:
+    """What a depth-change detector sees of a flat mover sliding sideways: strips at both
+    edges (its interior lies where its own surface was a frame earlier)."""
+    gt = frame.gt_dynamic
+    cols = np.flatnonzero(gt.any(0))
+    mask = np.zeros_like(gt)
+    if len(cols):
+        for a in (cols[0], cols[-1] - width_px + 1):
+            mask[:, a : a + width_px] = gt[:, a : a + width_px]
+    return mask
+
+
+def test_a_filled_segment_stays_whole_while_its_edges_are_seen():
+    # a plain (trackless) panel: no track evidence, so only the proposal speaks. The first frames
+    # propose it whole, later ones only its two edges (about a quarter of it). (From frame 10 on
+    # a wall track at the panel's leading edge stays on the wall and counts as static evidence
+    # on the panel, which ends the hysteresis: the sequence stops before.)
+    frames = sequence(10, panel_tex=np.full((1024, 1024, 3), 128, np.uint8))
+    props = [f.gt_dynamic.copy() if i < 3 else edges(f) for i, f in enumerate(frames)]
+    later = range(4, len(frames))
+    assert np.mean([f1(props[i], frames[i].gt_dynamic) for i in later]) < 0.5
+    on = _run_guard(frames, props)
+    assert min(f1(on[i].mask, frames[i].gt_dynamic) for i in later) > 0.9
+    off = _run_guard(frames, props, continue_fill=False)
+    assert max(f1(off[i].mask, frames[i].gt_dynamic) for i in later) < 0.5
+    # the hysteresis needs the proposal: with it gone, only the memory's own rules apply
+    gone = _run_guard(frames, [p if i < 3 else np.zeros_like(p) for i, p in enumerate(props)], memory=False)
+    assert not any(gone[i].mask.any() for i in later)
 
 
 def test_a_paused_mover_stays_masked_and_is_released_later():

@@ -616,3 +616,40 @@ def test_continuity_kernel_matches_the_numpy_definition():
     m[:-1, :] &= np.abs(z[1:, :] - z[:-1, :]) <= thr[:-1, :]
     assert 0.2 < m.mean() < 0.9
     np.testing.assert_array_equal(out, m)
+
+
+def test_rgbd_takes_its_tracks_and_pose_from_the_mask_blind_motion():
+    """With the pipeline's mask-blind motion (``ctx.motion``) lk_vibe_rgbd tracks nothing
+    itself: its tracks, their verdicts and its rigid motion are the motion's; without one (or
+    on a frame whose motion is unknown) it tracks on its own."""
+    from semslam.motion import MotionOptions, MotionTracker
+
+    frames = _parallax_frames(n=24)
+    tracker = MotionTracker(MotionOptions(scale=0.5))
+    shared, own = LKViBeRGBDDetector({"process_scale": 1.0}), LKViBeRGBDDetector({"process_scale": 1.0, "shared_motion": False})
+    counts = {"shared": MaskCounts(), "own": MaskCounts()}
+    used = 0
+    for i, (img, depth, gt, intr) in enumerate(frames):
+        m = tracker.track(i, img, depth, intr, np.eye(4))
+        masks = {"shared": shared.detect(img, depth, intr, m), "own": own.detect(img, depth, intr, m)}
+        if i >= 4:
+            for k, mask in masks.items():
+                counts[k].add(mask, gt)
+        if i == 0 or not m.ok:
+            continue
+        used += 1
+        gm = shared.last["motion"]
+        np.testing.assert_allclose(gm.p1, m.uv * 2.0, atol=1e-4)  # motion px (0.5) -> detector px (1.0)
+        np.testing.assert_array_equal(gm.moving, m.state == -1)
+        np.testing.assert_allclose(gm.rigid[1], np.linalg.inv(m.T_prev_cur)[:3, 3], atol=1e-9)
+        assert shared._prev_corners is None  # no corners of its own were detected
+        assert len(own.last["motion"].p1) != len(gm.p1) or not np.allclose(own.last["motion"].p1, gm.p1)
+    assert used >= 20
+    assert counts["shared"].scores()["f1"] > 0.5 and counts["own"].scores()["f1"] > 0.5  # the square, found either way
+    # the motion unknown for a frame: the detector's own LK + PnP for it
+    img, depth, _, intr = frames[-1]  # the last frame again: the detector's own tracks find no motion
+    lost = tracker.track(99, img, depth, intr, np.eye(4))
+    lost.ok = False
+    shared.detect(img, depth, intr, lost)
+    gm = shared.last["motion"]
+    assert gm.ok and gm.corners > len(lost.uv) and gm.median_flow < 0.1

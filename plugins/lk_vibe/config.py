@@ -113,6 +113,7 @@ class LKViBeRGBDConfig(LKViBeConfig):
     """The lk_vibe_rgbd detector: Algorithm 1 with the project's RGB-D extensions switched on."""
 
     use_depth: bool = True
+    shared_motion: bool = True  # take the tracks and the rigid camera motion from the pipeline's mask-blind motion (semslam.motion, ctx.motion) when it has one, instead of tracking the frame a second time; its own LK + PnP otherwise
 
 
 class PlainViBeConfig(_Model):

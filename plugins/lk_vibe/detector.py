@@ -46,7 +46,7 @@ from semslam import DynamicMask, Frame, hookimpl, validate_options
 
 from . import kernels
 from .config import KNNConfig, LKViBeConfig, LKViBeRGBDConfig, MOG2Config, PlainViBeConfig
-from .motion import GlobalMotion, MotionEstimator, coverage, gather_index, mask_through, max_corner_displacement, warp_into
+from .motion import GlobalMotion, MotionEstimator, apply_homography, coverage, gather_index, mask_through, max_corner_displacement, warp_into
 from .vibe import ViBe, ViBePlus, ViBeResult
 
 log = logging.getLogger(__name__)
@@ -106,7 +106,7 @@ class LKViBeDetector:
     @hookimpl
     def semslam_detect_dynamic(self, frame: Frame, ctx: Any) -> DynamicMask:
         t0 = time.perf_counter()
-        mask = self.detect(frame.rgb, frame.depth, frame.intrinsics)
+        mask = self.detect(frame.rgb, frame.depth, frame.intrinsics, getattr(ctx, "motion", None))
         ms = (time.perf_counter() - t0) * 1e3
         log_ = getattr(ctx, "log", None)
         if log_ is not None and log_.wants(f"detectors/{self.name}"):
@@ -115,8 +115,13 @@ class LKViBeDetector:
 
     # -- the algorithm ----------------------------------------------------------------------
 
-    def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None, intrinsics: Any = None) -> np.ndarray:
-        """The dynamic mask (``H x W`` bool) of one RGB frame; frames must come in order."""
+    def detect(self, rgb: np.ndarray, depth: np.ndarray | None = None, intrinsics: Any = None, motion: Any = None) -> np.ndarray:
+        """The dynamic mask (``H x W`` bool) of one RGB frame; frames must come in order.
+
+        :param motion: this frame's mask-blind :class:`semslam.motion.CameraMotion`; with
+            ``shared_motion`` (``lk_vibe_rgbd``) its tracks and rigid motion replace the
+            detector's own LK tracking and PnP fit. ``lk_vibe`` ignores it.
+        """
         cfg = self.cfg
         if not cfg.use_depth:
             depth = None  # Algorithm 1: colour alone
@@ -137,8 +142,12 @@ class LKViBeDetector:
 
         # 1. global motion previous -> current, chained into A (model -> current)
         K = intrinsics.scaled(*size).K if intrinsics is not None and depth is not None else None
-        z0 = self._depth_at(self._prev_corners, sx) if self._prev_depth is not None else None
-        gm = self.motion.estimate(self._prev_grey, grey, self._prev_corners, z0, K)
+        gm = self._shared(motion, sx) if K is not None else None
+        if gm is None:
+            if self._prev_corners is None:
+                self._prev_corners = self.motion.corners(self._prev_grey)
+            z0 = self._depth_at(self._prev_corners, sx) if self._prev_depth is not None else None
+            gm = self.motion.estimate(self._prev_grey, grey, self._prev_corners, z0, K)
         if not gm.ok:
             log.info("lk_vibe: frame %d: global motion unknown (%d tracks), background model restarted", self.frames, len(gm.p0))
             self.vibe.initialise(img)
@@ -298,7 +307,7 @@ class LKViBeDetector:
     def _remember(self, img: np.ndarray, grey: np.ndarray, depth: np.ndarray | None, depth_small: np.ndarray | None) -> None:
         self._prev_rgb = img
         self._prev_grey = grey
-        self._prev_corners = self.motion.corners(grey)
+        self._prev_corners = None if getattr(self.cfg, "shared_motion", False) else self.motion.corners(grey)  # detected when needed
         self._prev_depth = depth
         self._prev_depth_small = depth_small
 
@@ -391,6 +400,26 @@ class LKViBeDetector:
         )
         return moved_in, confirmed
 
+    def _shared(self, motion: Any, sx: float) -> GlobalMotion | None:
+        """The global motion from the pipeline's mask-blind motion (``shared_motion``): its
+        tracks at this detector's resolution, its rigid motion, its verdict per track (off the
+        camera motion: moving) and a homography fitted to the tracks on the motion. None when
+        sharing is off or the motion is unknown for this frame (the detector tracks itself)."""
+        if motion is None or not getattr(self.cfg, "shared_motion", False) or not motion.ok or len(motion.uv) < self.cfg.motion.min_tracks:
+            return None
+        f = sx / motion.scale
+        a, b = motion.uv_prev * np.float32(f), motion.uv * np.float32(f)
+        on = motion.state == 1
+        if on.sum() < 4:
+            return None
+        H, _ = cv2.findHomography(a[on], b[on], cv2.RANSAC, self.cfg.motion.ransac_px, maxIters=200, confidence=0.99)
+        if H is None or not np.all(np.isfinite(H)):
+            return None
+        T = np.linalg.inv(motion.T_prev_cur)  # previous camera -> current camera
+        residual = np.linalg.norm(apply_homography(H, a) - b, axis=1).astype(np.float32)
+        flow = np.linalg.norm(b - a, axis=1)
+        return GlobalMotion(H, a, b, on, motion.state == -1, residual, float(np.median(flow[on])), len(a), (T[:3, :3], T[:3, 3]))
+
     def _depth_at(self, pts: np.ndarray, sx: float) -> np.ndarray | None:
         d = self._prev_depth
         if d is None or pts is None or len(pts) == 0:
@@ -469,8 +498,11 @@ class LKViBeRGBDDetector(LKViBeDetector):
     regions around the moving evidence (depth that moved in, moving tracks), with surfaces a
     past frame confirms cut out.
 
-    Its camera pose is its own: the PnP chain of :class:`MotionEstimator` on its tracks and
-    the previous frames' depth, never the odometry's (no feedback from its masks)."""
+    Its camera pose is never the odometry's (no feedback from its masks): in the pipeline it
+    takes the mask-blind motion of :mod:`semslam.motion` (``ctx.motion``: the same tracks and
+    rigid motion the mask guard checks masks against, ``shared_motion``); without one (the
+    guard off, a frame whose motion is unknown) the PnP chain of :class:`MotionEstimator` on
+    its own tracks and the previous frames' depth."""
 
     name = "lk_vibe_rgbd"
     Config = LKViBeRGBDConfig
