@@ -18,7 +18,13 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 * **memory**: the final mask is carried into the next frame with the estimated motion and
   each frame's depth; a carried segment that showed motion evidence in ``hold_min_frames``
   frames stays dynamic until it has shown none for ``release_frames`` frames (a mover that
-  pauses stays masked; a one-frame false alarm is not remembered);
+  pauses stays masked; a one-frame false alarm is not remembered). A segment masked whole
+  stays whole while the proposal covers more than ``continue_cover`` of it and no track on it
+  is confirmed static (``continue_fill``);
+* **look-ahead** (``lookahead``, the pipeline's first ``lookahead_frames`` frames): a frame is
+  re-decided (:meth:`MaskGuard.revise`) once the next frames are checked: its segments whose
+  tracks then moved off the camera motion are added, whole when that evidence reaches far
+  enough, else where it reaches;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -45,7 +51,27 @@ import numpy as np
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
-COUNTERS = ("filled", "released", "held", "floor_released", "support_released")
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised")
+
+
+@dataclass
+class _Ahead:
+    """What a look-ahead revision of one frame needs (``guard.lookahead``): its segments and tracks."""
+
+    proposal: np.ndarray  # the proposed mask (full size)
+    P: np.ndarray  # ... at the guard resolution
+    radius: int  # how far a moving track is evidence (guard px)
+    labels: np.ndarray  # depth segments (guard resolution)
+    final: np.ndarray  # the decided mask (guard resolution)
+    valid: np.ndarray  # valid depth (guard resolution)
+    open_: np.ndarray  # per segment: may still be filled (not dynamic, not static by its tracks, nothing static beside the claim)
+    structure: np.ndarray  # per segment: larger than structure_fraction
+    ids: np.ndarray  # the frame's tracks ...
+    tl: np.ndarray  # ... the segment each lies on
+    vi: np.ndarray  # ... its pixel (guard resolution)
+    ui: np.ndarray
+    on: np.ndarray  # ... on the camera motion (the support the mask must leave)
+    off_ids: np.ndarray  # ids of the tracks off the camera motion in this frame, away from depth edges
 
 
 @dataclass
@@ -59,6 +85,7 @@ class GuardDecision:
     checked: bool = True
     released: np.ndarray | None = None  # proposed pixels taken out (full size)
     added: np.ndarray | None = None  # pixels added beyond the proposal (full size)
+    ahead: _Ahead | None = field(default=None, repr=False)  # with guard.lookahead: what MaskGuard.revise needs
 
 
 def _down_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -306,7 +333,83 @@ class MaskGuard:
         new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
         self._remember(final_small, new_hold, depth, new_seen)
-        return GuardDecision(mask, counts, share, loss, True, proposal & ~mask, mask & ~proposal)
+        ahead = None
+        if getattr(o, "lookahead", 0) > 0:
+            open_ = fillable & ~dyn & ~static_ok
+            open_[0] = False
+            r = max(1, int(round(o.evidence_px * f)))
+            # every track the frame holds: the ones followed into it and the ones started on it
+            # (the first frame has only those), each where it lies in this frame
+            ids = motion.ids if len(motion.ids) == len(tl) else np.full(len(tl), -1, np.int64)
+            off_ids = ids[off]
+            if len(motion.new_ids):
+                nu = np.clip(np.rint((motion.new_uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
+                nv = np.clip(np.rint((motion.new_uv[:, 1] + 0.5) * f - 0.5).astype(int), 0, h - 1)
+                ui, vi = np.concatenate([ui, nu]), np.concatenate([vi, nv])
+                tl = np.concatenate([tl, labels[nv, nu]])
+                ids = np.concatenate([ids, motion.new_ids])
+                st = np.concatenate([st, np.zeros(len(nu), np.int8)])
+            ahead = _Ahead(proposal, P, r, labels, final_small, valid, open_, structure, ids, tl, vi, ui, st == 1, off_ids)
+        return GuardDecision(mask, counts, share, loss, True, proposal & ~mask, mask & ~proposal, ahead)
+
+    def revise(self, decision: GuardDecision, later: list[GuardDecision]) -> GuardDecision:
+        """Re-decide a frame once the next frames are known (``guard.lookahead``): a segment
+        whose tracks then moved off the camera motion (``min_moving_tracks`` of them,
+        ``moving_share`` of the segment's tracks; structure only on ``strong_tracks`` /
+        ``strong_share``) was a mover in this frame too, and is added, within the floor and
+        the support limit: whole when the proposal and the surroundings of those tracks
+        cover ``fill_support`` of it (or on strong evidence), else only where they do. Nothing
+        is released; the guard's memory is not changed."""
+        rec = decision.ahead
+        if rec is None or not later:
+            return decision
+        off = [d.ahead.off_ids for d in later if d.ahead is not None and len(d.ahead.off_ids)]
+        if not off or not len(rec.ids):
+            return decision
+        o = self.opt
+        nl = len(rec.open_)
+        flagged = np.isin(rec.ids, np.concatenate(off))
+        n_all = np.bincount(rec.tl, minlength=nl)
+        n_later = np.bincount(rec.tl[flagged], minlength=nl)
+        n_later[0] = 0
+        moving = (n_later >= o.min_moving_tracks) & (n_later >= o.moving_share * np.maximum(n_all, 1))
+        strong = (n_later >= o.strong_tracks) & (n_later >= o.strong_share * np.maximum(n_all, 1))
+        add = rec.open_ & ((moving & ~rec.structure) | strong)
+        if not add.any():
+            return decision
+        # as for a fill: the proposal and the surroundings of those tracks must cover enough of the segment
+        E = np.zeros(rec.P.shape, np.uint8)
+        E[rec.vi[flagged], rec.ui[flagged]] = 1
+        E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rec.radius + 1, 2 * rec.radius + 1))) > 0
+        areas = np.bincount(rec.labels.ravel(), minlength=nl)
+        S = rec.P | E
+        whole = strong | (np.bincount(rec.labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1))
+        nvalid = max(int(rec.valid.sum()), 1)
+        total_on = max(int(rec.on.sum()), 1)
+        order = np.flatnonzero(add)[np.argsort(-n_later[add], kind="stable")]  # the best evidence first
+        small = rec.final.copy()
+        on_masked = rec.on & small[rec.vi, rec.ui]
+        added = 0
+        for lab in order:
+            seg = rec.labels == lab
+            if not whole[lab]:  # the evidence reaches only part of it: that part
+                seg &= S
+            trial = small | seg
+            if float((rec.valid & ~trial).sum()) / nvalid < o.static_floor:
+                continue
+            trial_on = rec.on & trial[rec.vi, rec.ui]
+            if float(trial_on.sum()) / total_on > o.max_support_loss:
+                continue
+            small, on_masked = trial, trial_on
+            added += 1
+        if not added:
+            return decision
+        mask = decision.mask | _up_mask(small & ~rec.final, decision.mask.shape)
+        counts = dict(decision.counts)
+        counts["revised"] = counts.get("revised", 0) + added
+        share = float((rec.valid & ~small).sum()) / nvalid
+        loss = float(on_masked.sum()) / total_on
+        return GuardDecision(mask, counts, share, loss, True, rec.proposal & ~mask, mask & ~rec.proposal, rec)
 
     def _remember(self, mask, hold, depth, seen) -> None:
         self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen = mask, hold, depth, seen

@@ -75,6 +75,9 @@ class CameraMotion:
     inliers: int = 0
     scale: float = 0.5
     info: dict = field(default_factory=dict)
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # each track's id, kept while it lives (the guard's look-ahead follows tracks by it)
+    new_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # tracks started on this frame (followed from the next one on) ...
+    new_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ... and their ids
 
     @property
     def tracked(self) -> int:
@@ -146,6 +149,7 @@ class MotionTracker:
     def __init__(self, options: MotionOptions | None = None) -> None:
         self.opt = options or MotionOptions()
         self._rng = np.random.default_rng(self.opt.seed)
+        self._next_id = 0  # track ids are never reused, not even after a reset
         self.reset()
 
     def reset(self, pose: np.ndarray | None = None) -> None:
@@ -155,6 +159,7 @@ class MotionTracker:
         self._age = np.zeros(0, np.int32)  # frames in a row on the camera motion
         self._moved = np.zeros(0, np.int32)  # frames since the track was last off the camera motion (large: never)
         self._hist = np.zeros((0, max(1, self.opt.baseline), 2), np.float32)  # [:, k]: the track k + 1 frames back (nan: not tracked then)
+        self._ids = np.zeros(0, np.int64)
         self._past: list[tuple[np.ndarray | None, np.ndarray]] = []  # [k]: (depth, pose) k + 1 frames back
         self._velocity = np.eye(4)
         self.pose = None if pose is None else np.array(pose, float)
@@ -190,7 +195,7 @@ class MotionTracker:
             p1 = p1.reshape(-1, 2)
             fb = np.linalg.norm(p0r.reshape(-1, 2) - uv_prev, axis=1)
             keep = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < o.fb_max_px) & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= size[0] - 1) & (p1[:, 1] <= size[1] - 1)
-            uv_prev, uv, age, moved, hist = uv_prev[keep], p1[keep], self._age[keep], self._moved[keep], self._hist[keep]
+            uv_prev, uv, age, moved, hist, ids = uv_prev[keep], p1[keep], self._age[keep], self._moved[keep], self._hist[keep], self._ids[keep]
             state = np.zeros(len(uv), np.int8)
             if dsmall is not None and self._depth is not None and len(uv) >= o.min_inliers:
                 T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved)
@@ -206,6 +211,7 @@ class MotionTracker:
             age = np.zeros(0, np.int32)
             moved = np.zeros(0, np.int32)
             hist = np.zeros((0, max(1, o.baseline), 2), np.float32)
+            ids = np.zeros(0, np.int64)
         if ok:
             self._velocity = T
         else:
@@ -215,10 +221,11 @@ class MotionTracker:
             hist = np.concatenate([uv_prev.reshape(-1, 1, 2).astype(np.float32), hist[:, :-1]], axis=1) if len(uv) else hist
         self.pose = self.pose @ T  # world <- prev <- cur
         motion = CameraMotion(
-            index, ok, T, self.pose.copy(), uv.astype(np.float32), uv_prev.astype(np.float32), state, age.astype(np.int32), moved.astype(np.int32), int((state == 1).sum()), o.scale, info
+            index, ok, T, self.pose.copy(), uv.astype(np.float32), uv_prev.astype(np.float32), state, age.astype(np.int32), moved.astype(np.int32), int((state == 1).sum()), o.scale, info, ids
         )
         # top up the tracks for the next frame, away from the live ones
-        self._uv, self._age, self._moved, self._hist = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist)
+        self._uv, self._age, self._moved, self._hist, self._ids = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist, ids)
+        motion.new_uv, motion.new_ids = self._uv[len(uv) :].copy(), self._ids[len(uv) :].copy()
         self._grey, self._depth = grey, dsmall
         return motion
 
@@ -317,11 +324,11 @@ class MotionTracker:
         good &= ~ok1[None] | (d3 < tol * tol)
         return good
 
-    def _top_up(self, grey, uv, age, moved, hist):
+    def _top_up(self, grey, uv, age, moved, hist, ids):
         o = self.opt
         need = o.max_tracks - len(uv)
         if need < max(1, o.max_tracks // 5) and len(uv) >= o.min_inliers:  # top up once a fifth is lost (corner detection is most of a frame's cost)
-            return uv, age, moved, hist
+            return uv, age, moved, hist, ids
         block = np.full(grey.shape, 255, np.uint8)
         if len(uv):
             h, w = grey.shape
@@ -330,13 +337,16 @@ class MotionTracker:
             block = cv2.erode(block, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
         pts = cv2.goodFeaturesToTrack(grey, maxCorners=need, qualityLevel=0.01, minDistance=o.min_distance_px, mask=block, blockSize=5)
         if pts is None:
-            return uv, age, moved, hist
+            return uv, age, moved, hist, ids
         pts = pts.reshape(-1, 2).astype(np.float32)
+        new_ids = np.arange(self._next_id, self._next_id + len(pts), dtype=np.int64)
+        self._next_id += len(pts)
         return (
             np.concatenate([uv, pts]),
             np.concatenate([age, np.zeros(len(pts), np.int32)]),
             np.concatenate([moved, np.full(len(pts), 1000, np.int32)]),
             np.concatenate([hist, np.full((len(pts), hist.shape[1], 2), np.nan, np.float32)]),
+            np.concatenate([ids, new_ids]),
         )
 
     def _baseline_outliers(self, uv, hist, depth, pose):

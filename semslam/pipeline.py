@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -68,6 +69,17 @@ def open_source(spec: str, registry: Registry, config: RunConfig):
     if not Path(spec).exists() and spec != "synthetic":
         raise SourceError(f"{spec}: no such file or folder (sources: a TUM folder, a ROS bag, or 'synthetic')")
     raise SourceError(f"{spec}: no installed source can read it; installed sources: {', '.join(names)}")
+
+
+@dataclass
+class _Front:
+    """A frame through the stages up to its checked mask, waiting for the rest (the odometry)."""
+
+    frame: Frame
+    ctx: FrameContext
+    timings: dict[str, float]
+    proposed: np.ndarray  # the fused mask before the guard
+    decision: Any = None  # the guard's GuardDecision (None without a guard)
 
 
 @dataclass
@@ -310,6 +322,7 @@ class Pipeline:
         journal = Journal(out / JOURNAL, self._journal_state if resume else None)
         stop = _DeferredInterrupt()
         blas = None
+        pending: deque[tuple[int, _Front | FrameError]] = deque()  # frames waiting for the guard's look-ahead
         try:
             blas = _limit_blas_threads(cfg.blas_threads)
             stop.install()
@@ -327,10 +340,49 @@ class Pipeline:
                     journal.commit(self._durable_through(i))
                 log.warning("skipping frame %d: %s", i, err)
 
+            # guard.lookahead: each frame's odometry waits for that many later frames' checks
+            ahead = cfg.guard.lookahead if self.guard is not None else 0
+
+            def finish(i: int, item: _Front | FrameError, later: list[_Front] | None) -> None:
+                nonlocal done
+                if isinstance(item, FrameError):
+                    skip(i, item)
+                    return
+                frame, ctx, timings = item.frame, item.ctx, item.timings
+                try:
+                    fused, pose = self._back(item, later=later)
+                except FrameError as e:  # a stage read a deferred part of the frame (its labels) that is bad
+                    skip(i, e)
+                    return
+                if masks_dir is not None:
+                    _write_mask(safe_join(masks_dir, f"{frame.stamp_name}.png"), fused)
+                result = FrameResult(frame, ctx.masks, fused, ctx.instances, pose, timings, ctx.metrics)
+                t = time.perf_counter()
+                self._stage("observers", lambda: hook.semslam_frame_done(result=result, ctx=ctx), frame.stamp_name)
+                timings["observers"] = (time.perf_counter() - t) * 1e3
+                for s, v in timings.items():
+                    stage_ms[s] = stage_ms.get(s, 0.0) + v
+                run.frame_metrics.append(dict(ctx.metrics))
+                journal.add(frame_record(frame, pose, ctx.metrics, timings))
+                journal.commit(self._durable_through(i))  # once the recording holds the frame too
+                done += 1
+                if progress:
+                    progress(i + 1, n)
+
+            def release(keep: int) -> None:
+                """Finish the waiting frames until ``keep`` are left, each with the later ones it waited for."""
+                while len(pending) > keep:
+                    j, item = pending.popleft()
+                    finish(j, item, [f for _, f in pending if isinstance(f, _Front)])
+
             for i, frame, read_ms in self._frames(warm if warm is not None else start, n):
                 stop.check()
                 if isinstance(frame, FrameError):
-                    skip(i, frame)
+                    if pending:
+                        pending.append((i, frame))
+                        release(ahead if i < start + cfg.guard.lookahead_frames else 0)
+                    else:
+                        skip(i, frame)
                     continue
                 muted = ("detectors/", GUARD_MASKS) if i % cfg.recording.intermediates_every else ()
                 ctx = FrameContext(run, frame, FrameLog(cfg.recording.enabled and i != warm, muted))
@@ -343,31 +395,26 @@ class Pipeline:
                     continue
                 timings = {"read": read_ms}
                 try:
-                    fused, pose = self._process(frame, ctx, timings)
+                    front = self._front(frame, ctx, timings)
                 except FrameError as e:  # a stage read a deferred part of the frame (its labels) that is bad
-                    skip(i, e)
-                    continue
-                if masks_dir is not None:
-                    _write_mask(safe_join(masks_dir, f"{frame.stamp_name}.png"), fused)
-                result = FrameResult(frame, ctx.masks, fused, ctx.instances, pose, timings, ctx.metrics)
-                t = time.perf_counter()
-                self._stage("observers", lambda: hook.semslam_frame_done(result=result, ctx=ctx), frame.stamp_name)  # noqa: B023 - called at once
-                timings["observers"] = (time.perf_counter() - t) * 1e3
-                for s, v in timings.items():
-                    stage_ms[s] = stage_ms.get(s, 0.0) + v
-                run.frame_metrics.append(dict(ctx.metrics))
-                journal.add(frame_record(frame, pose, ctx.metrics, timings))
-                journal.commit(self._durable_through(i))  # once the recording holds the frame too
-                done += 1
-                if progress:
-                    progress(i + 1, n)
+                    front = e
+                pending.append((i, front))
+                release(ahead if i < start + cfg.guard.lookahead_frames else 0)
                 stop.check()
+            release(0)
         except KeyboardInterrupt as e:
             run.interrupted = True
             error = e
+            if pending:
+                try:  # the frames waiting for their look-ahead are finished with what is known
+                    release(0)
+                except Exception as e2:  # noqa: BLE001 - the interrupt is what is reported
+                    log.warning("%d frames waiting for the look-ahead were not finished: %s", len(pending), e2)
             log.warning("interrupted after %d frames; writing what was computed", done)
         except BaseException as e:  # noqa: BLE001 - results are written before re-raising
             error = e
+            if pending:
+                log.warning("%d frames waiting for the look-ahead were not finished", len(pending))
         finally:
             stop.uninstall()
             if blas is not None:
@@ -384,7 +431,12 @@ class Pipeline:
 
     def _process(self, frame, ctx: FrameContext, timings: dict[str, float], warm_up: bool = False):
         """Run the per-frame stages; returns (fused mask, pose) and fills ``ctx`` and ``timings``."""
-        hook, cfg, run = self.pm.hook, self.config, ctx.run
+        front = self._front(frame, ctx, timings)
+        return self._back(front, warm_up)
+
+    def _front(self, frame, ctx: FrameContext, timings: dict[str, float]) -> _Front:
+        """The stages up to the checked mask: motion, segmentation, detectors, fuser, guard."""
+        hook, run = self.pm.hook, ctx.run
         name = frame.stamp_name
 
         def timed(stage, fn):
@@ -402,9 +454,31 @@ class Pipeline:
         ctx.masks = [m for m in timed("detect", lambda: hook.semslam_detect_dynamic(frame=frame, ctx=ctx)) if m is not None]
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
-        proposed = fused
-        if guard is not None:
-            decision = timed("guard", lambda: guard.check(frame, proposed, ctx.motion))
+        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion)) if guard is not None else None
+        return _Front(frame, ctx, timings, fused, decision)
+
+    def _back(self, front: _Front, warm_up: bool = False, later: list[_Front] | None = None):
+        """The stages after the checked mask (odometry, mapping) and the frame's scores; with
+        ``later`` (``guard.lookahead``) the guard first re-decides the frame with what the
+        later frames showed."""
+        frame, ctx, timings, proposed = front.frame, front.ctx, front.timings, front.proposed
+        hook, cfg, run = self.pm.hook, self.config, ctx.run
+        name = frame.stamp_name
+
+        def timed(stage, fn):
+            t = time.perf_counter()
+            r = self._stage(stage, fn, name)
+            timings[stage] = (time.perf_counter() - t) * 1e3
+            return r
+
+        guard = self.guard
+        fused = proposed
+        if guard is not None and front.decision is not None:
+            decision = front.decision
+            if later:
+                t = time.perf_counter()
+                decision = self._stage("guard", lambda: guard.revise(decision, [f.decision for f in later if f.decision is not None]), name)
+                timings["guard"] = timings.get("guard", 0.0) + (time.perf_counter() - t) * 1e3
             fused = decision.mask
             _log_guard(ctx, decision)
         static = ~dilate(fused, cfg.fusion.dilate_px)
@@ -413,6 +487,29 @@ class Pipeline:
             raise PluginError(f"odometry {cfg.odometry!r} returned no pose for frame {name}")
         if warm_up:
             return fused, pose
+        if guard is not None and ctx.motion is not None and ctx.motion.ok and run.trajectory:
+            _pose_gap(ctx, run.trajectory[-1].pose, pose.pose)
+        timed("mapping", lambda: hook.semslam_update_map(frame=frame, pose=pose, static_mask=static, ctx=ctx))
+        run.trajectory.append(pose)
+        run.frame_names.append(name)
+        if frame.gt_pose is not None:
+            run.gt_trajectory.append((frame.timestamp, frame.gt_pose))
+            ctx.metrics["ape_m"] = float(np.linalg.norm(pose.pose[:3, 3] - frame.gt_pose[:3, 3]))
+        if frame.gt_dynamic is not None:
+            c = MaskCounts().add(fused, frame.gt_dynamic)
+            for k, v in c.scores().items():
+                ctx.metrics[f"mask_{k}"] = v
+            for k in ("tp", "fp", "fn"):
+                ctx.metrics[f"mask_px_{k}"] = getattr(c, k)
+            scored = [(m.detector, m.mask) for m in ctx.masks]
+            if guard is not None:
+                scored.append(("fuser", proposed))  # the fused mask before the guard
+            for det, mask in scored:
+                cm = MaskCounts().add(mask, frame.gt_dynamic)
+                ctx.metrics[f"mask_f1/{det}"] = cm.scores()["f1"]
+                for k in ("tp", "fp", "fn"):
+                    ctx.metrics[f"mask_px_{k}/{det}"] = getattr(cm, k)
+        return fused, pose
         if guard is not None and ctx.motion is not None and ctx.motion.ok and run.trajectory:
             _pose_gap(ctx, run.trajectory[-1].pose, pose.pose)
         timed("mapping", lambda: hook.semslam_update_map(frame=frame, pose=pose, static_mask=static, ctx=ctx))

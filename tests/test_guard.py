@@ -233,6 +233,28 @@ def test_the_first_frame_with_a_mover_is_decided_per_segment():
     assert set(d.counts) == set(COUNTERS)
 
 
+def test_the_look_ahead_re_decides_the_first_frames():
+    # a panel moving from the first frame on, which no detector reports: frame 0 has no motion
+    # and no proposal, so it is decided static; its tracks are off the camera motion in the next
+    # frames, and with the look-ahead frame 0 is re-decided with them
+    frames = sequence(7)
+    props = [np.zeros((H, W), bool) for _ in frames]
+    guard = MaskGuard(GuardOptions(lookahead=5))
+    decisions = []
+    for f, p in zip(frames, props):
+        decisions.append(guard.check(f, p, guard.observe(f, f.gt_pose)))
+    first = decisions[0]
+    assert f1(first.mask, frames[0].gt_dynamic) < 0.05
+    revised = guard.revise(first, decisions[1:6])
+    assert f1(revised.mask, frames[0].gt_dynamic) > 0.8
+    assert revised.counts["revised"] >= 1 and revised.added.any() and not revised.released.any()
+    assert first.counts["revised"] == 0 and not first.mask.any()  # the decision itself is left as it was
+    # nothing later, or a guard without the look-ahead: the decision stands
+    assert guard.revise(first, []) is first
+    plain = _run_guard(frames, props)
+    assert plain[0].ahead is None and MaskGuard(GuardOptions()).revise(plain[0], plain[1:]) is plain[0]
+
+
 def test_an_exact_mask_is_not_checked():
     f = render(0.0, -0.3)
     guard = MaskGuard(GuardOptions())
@@ -264,6 +286,12 @@ def test_the_pipeline_counts_and_logs_the_guard(tmp_path):
     # the odometry and the mask-blind motion agree on this small sequence to a few cm per frame
     assert 0 <= g["pose_gap_m_median"] < 0.03 and g["pose_gap_m_max"] >= g["pose_gap_m_median"]
     # off: no guard, no counters; none alone or oracle alone: nothing to check
+    # the look-ahead: the first frames wait for the later ones; every frame is finished, in order
+    cfg3 = cfg.model_copy(update={"guard": GuardOptions(lookahead=4, lookahead_frames=6), "out": str(tmp_path / "ahead"), "detectors": ["lk_vibe_rgbd"]})
+    s3 = Pipeline(cfg3).run()
+    assert s3.metrics["frames"] == 12 and "revised" in s3.metrics["guard"]
+    rows3 = [json.loads(line) for line in (tmp_path / "ahead" / "per_frame.jsonl").read_text().splitlines()]
+    assert [r["index"] for r in rows3] == list(range(12))
     for dets, enabled in ((["lk_vibe"], False), (["none"], True), (["oracle"], True)):
         cfg2 = cfg.model_copy(update={"detectors": dets, "guard": GuardOptions(enabled=enabled), "out": str(tmp_path / f"{dets[0]}-{enabled}")})
         assert Pipeline(cfg2).guard is None
@@ -290,3 +318,31 @@ def test_the_recording_holds_the_guard_masks_and_scalars(tmp_path):
         v = series[f"metrics/guard/{k}"].values
         assert len(v) == 8 and np.all(np.isfinite(v))
     assert sum(series["metrics/guard/filled"].values) == s.metrics["guard"]["filled"]
+
+
+def test_an_interrupt_finishes_the_frames_waiting_for_the_look_ahead(tmp_path):
+    import signal
+
+    from semslam.pipeline import Pipeline
+
+    cfg = RunConfig(
+        source="synthetic",
+        detectors=["lk_vibe_rgbd"],
+        writers=[],
+        out=str(tmp_path / "r"),
+        source_options={"frames": 12},
+        recording={"enabled": False},
+        synthetic={"width": 160, "height": 120},
+        guard=GuardOptions(lookahead=4, lookahead_frames=10),
+    )
+    seen: list[int] = []
+
+    def progress(done: int, total: int) -> None:
+        seen.append(done)
+        if done == 1:  # frame 0 is finished once frame 4 is checked: frames 1-4 are waiting
+            signal.raise_signal(signal.SIGINT)
+
+    s = Pipeline(cfg).run(progress=progress)
+    assert s.metrics["interrupted"] is True
+    assert seen == [1, 2, 3, 4, 5] and s.metrics["frames"] == 5  # the waiting frames were finished, nothing more
+    assert len([ln for ln in (tmp_path / "r" / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]) == 5
