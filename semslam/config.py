@@ -167,7 +167,7 @@ class GuardOptions(_Model):
     release_frames: int = Field(30, ge=1)  # a carried segment is released after this many frames without motion evidence
     hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried ...
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
-    lookahead: int = Field(0, ge=0, le=30)  # the first frames are re-decided once this many later frames are known (their segments whose tracks later move off the camera motion are added); their odometry, map and outputs wait as long. 0: off
+    lookahead: int = Field(0, ge=0, le=30)  # re-decide the first frames once this many later ones are checked (segments whose tracks then move are added); their odometry waits as long. 0: off
     lookahead_frames: int = Field(12, ge=1)  # ... the frames from the run's start that wait for it (chosen on the tuning set); later frames go through at once
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
