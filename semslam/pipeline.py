@@ -434,17 +434,24 @@ class Pipeline:
         front = self._front(frame, ctx, timings)
         return self._back(front, warm_up)
 
+    def _timer(self, name: str, timings: dict[str, float]) -> Callable[[str, Callable[[], Any]], Any]:
+        """``timed(stage, fn)``: run one stage of frame ``name`` (errors named, see :meth:`_stage`)
+        and add its milliseconds to ``timings[stage]``."""
+
+        def timed(stage: str, fn: Callable[[], Any]) -> Any:
+            t = time.perf_counter()
+            try:
+                return self._stage(stage, fn, name)
+            finally:
+                timings[stage] = timings.get(stage, 0.0) + (time.perf_counter() - t) * 1e3
+
+        return timed
+
     def _front(self, frame, ctx: FrameContext, timings: dict[str, float]) -> _Front:
         """The stages up to the checked mask: motion, segmentation, detectors, fuser, guard."""
         hook, run = self.pm.hook, ctx.run
         name = frame.stamp_name
-
-        def timed(stage, fn):
-            t = time.perf_counter()
-            r = self._stage(stage, fn, name)
-            timings[stage] = (time.perf_counter() - t) * 1e3
-            return r
-
+        timed = self._timer(name, timings)
         guard = self.guard
         if guard is not None:
             ctx.motion = timed("motion", lambda: guard.observe(frame, start_pose(frame, ctx)))
@@ -464,21 +471,13 @@ class Pipeline:
         frame, ctx, timings, proposed = front.frame, front.ctx, front.timings, front.proposed
         hook, cfg, run = self.pm.hook, self.config, ctx.run
         name = frame.stamp_name
-
-        def timed(stage, fn):
-            t = time.perf_counter()
-            r = self._stage(stage, fn, name)
-            timings[stage] = (time.perf_counter() - t) * 1e3
-            return r
-
+        timed = self._timer(name, timings)
         guard = self.guard
         fused = proposed
         if guard is not None and front.decision is not None:
             decision = front.decision
             if later:
-                t = time.perf_counter()
-                decision = self._stage("guard", lambda: guard.revise(decision, [f.decision for f in later if f.decision is not None]), name)
-                timings["guard"] = timings.get("guard", 0.0) + (time.perf_counter() - t) * 1e3
+                decision = timed("guard", lambda: guard.revise(decision, [f.decision for f in later if f.decision is not None]))
             fused = decision.mask
             _log_guard(ctx, decision)
         static = ~dilate(fused, cfg.fusion.dilate_px)
@@ -487,29 +486,6 @@ class Pipeline:
             raise PluginError(f"odometry {cfg.odometry!r} returned no pose for frame {name}")
         if warm_up:
             return fused, pose
-        if guard is not None and ctx.motion is not None and ctx.motion.ok and run.trajectory:
-            _pose_gap(ctx, run.trajectory[-1].pose, pose.pose)
-        timed("mapping", lambda: hook.semslam_update_map(frame=frame, pose=pose, static_mask=static, ctx=ctx))
-        run.trajectory.append(pose)
-        run.frame_names.append(name)
-        if frame.gt_pose is not None:
-            run.gt_trajectory.append((frame.timestamp, frame.gt_pose))
-            ctx.metrics["ape_m"] = float(np.linalg.norm(pose.pose[:3, 3] - frame.gt_pose[:3, 3]))
-        if frame.gt_dynamic is not None:
-            c = MaskCounts().add(fused, frame.gt_dynamic)
-            for k, v in c.scores().items():
-                ctx.metrics[f"mask_{k}"] = v
-            for k in ("tp", "fp", "fn"):
-                ctx.metrics[f"mask_px_{k}"] = getattr(c, k)
-            scored = [(m.detector, m.mask) for m in ctx.masks]
-            if guard is not None:
-                scored.append(("fuser", proposed))  # the fused mask before the guard
-            for det, mask in scored:
-                cm = MaskCounts().add(mask, frame.gt_dynamic)
-                ctx.metrics[f"mask_f1/{det}"] = cm.scores()["f1"]
-                for k in ("tp", "fp", "fn"):
-                    ctx.metrics[f"mask_px_{k}/{det}"] = getattr(cm, k)
-        return fused, pose
         if guard is not None and ctx.motion is not None and ctx.motion.ok and run.trajectory:
             _pose_gap(ctx, run.trajectory[-1].pose, pose.pose)
         timed("mapping", lambda: hook.semslam_update_map(frame=frame, pose=pose, static_mask=static, ctx=ctx))
