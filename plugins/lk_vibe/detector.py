@@ -342,10 +342,10 @@ class LKViBeDetector:
         cfg = self.cfg
         m = np.empty(z.shape, bool)
         kernels.continuity(np.ascontiguousarray(z, np.float32), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
+        n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)  # the areas by bincount: half the cost of ...WithStats
         count = np.bincount(labels[seeds & m], minlength=n)
         count[0] = 0
-        area = stats[:, cv2.CC_STAT_AREA]
+        area = np.bincount(labels.ravel(), minlength=n)
         keep = (count >= max(2.0, cfg.grow_min_seeds * z.size)) & (area <= cfg.grow_max_frac * z.size)
         if support is not None and cfg.grow_support > 0:  # ViBe+ must see change on part of the region
             keep &= np.bincount(labels[support & m], minlength=n) >= cfg.grow_support * area
