@@ -3,7 +3,8 @@
 The default synthetic sequence (seed 0, 640x480) is rendered once and exported as a TUM folder
 (``--data-dir`` keeps it between runs), so rendering is never timed. Each run is a child
 process of its own (``semslam.runner.run``, the reader thread prefetching as in a normal run)
-with ``--threads`` torch threads (the ``yolact`` option ``threads``), optionally pinned to
+with ``--threads`` torch threads (the ``yolact`` option ``threads``; default the detector's own:
+1 with the worker, torch's choice without), optionally pinned to
 ``--cpus`` (``0,1``: two cores of a larger machine). Printed per run: frames/s over the frames
 after the first ``--warmup`` (the wall clock between their ``semslam_frame_done`` calls), the
 whole loop's ``fps`` from ``metrics.json``, the process CPU time per frame (all threads: on a
@@ -12,7 +13,7 @@ shared machine a steadier figure than the wall clock; two idle cores give at mos
 (``stage_ms_per_frame`` of ``metrics.json``: with the worker, ``segment`` is only the wait for
 the worker's result), and the network's own ms per frame (``metrics.json`` ``yolact``).
 
-    python benchmarks/bench_pipeline_yolact.py [--frames 100] [--repeat 2] [--threads 2] [--cpus 0,1]
+    python benchmarks/bench_pipeline_yolact.py [--frames 100] [--repeat 2] [--threads N] [--cpus 0,1]
         [--odometry kiss_icp] [--writers map_ply] [--no-record] [--weights FILE] [--json out.json]
 """
 
@@ -39,7 +40,8 @@ def child(spec: dict) -> dict:
         os.sched_setaffinity(0, spec["cpus"])
     import torch
 
-    torch.set_num_threads(spec["threads"])
+    if spec["threads"]:
+        torch.set_num_threads(spec["threads"])
     logging.disable(logging.WARNING)
     from semslam import hookimpl, runner
     from semslam.config import build_config
@@ -67,7 +69,9 @@ def child(spec: dict) -> dict:
         out=Path(spec["out"]),
         recording={"enabled": spec["record"]},
         source_options={"frames": spec["frames"]},
-        components={"yolact": {"worker": spec["worker"], "threads": spec["threads"], "device": "cpu", **({"weights": spec["weights"]} if spec.get("weights") else {})}},
+        components={
+            "yolact": {"worker": spec["worker"], **({"threads": spec["threads"]} if spec["threads"] else {}), "device": "cpu", **({"weights": spec["weights"]} if spec.get("weights") else {})}
+        },
     )
     clock = Clock()
     summary = runner.run(cfg, observers=[clock])
@@ -122,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--warmup", type=int, default=5, help="frames left out of the frames/s (model and kernels warming up)")
     ap.add_argument("--repeat", type=int, default=1, help="rounds of (worker on, worker off), alternating which goes first")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the detector's: 1 with the worker, torch's choice without)")
     ap.add_argument("--cpus", default=None, help="pin each run to these CPUs, e.g. 0,1")
     ap.add_argument("--odometry", default="kiss_icp")
     ap.add_argument("--writers", default="map_ply", help="map writers, comma separated ('' for none)")
@@ -162,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
     load = os.getloadavg()
     print(
-        f"lk_vibe,yolact + {a.odometry} + [{a.writers}]{'' if a.no_record else ' + recording'}, {a.frames} frames 640x480, {a.threads} torch threads, {rows[0]['cpus']} CPUs; load average {load[0]:.1f}"
+        f"lk_vibe,yolact + {a.odometry} + [{a.writers}]{'' if a.no_record else ' + recording'}, {a.frames} frames 640x480, {a.threads or 'default'} torch threads, {rows[0]['cpus']} CPUs; load average {load[0]:.1f}"
     )
     for worker in (True, False):
         f = sorted(r["fps"] for r in rows if r["worker"] == worker)

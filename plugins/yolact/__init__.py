@@ -71,7 +71,7 @@ class YolactConfig(BaseModel):
     depth_gate_m: float = Field(0.5, ge=0.0)  # a moving instance's pixels farther than this from its median depth are not rejected (0: off)
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
-    threads: int | None = Field(None, ge=1)  # torch CPU threads (default: torch's choice)
+    threads: int | None = Field(None, ge=1)  # torch CPU threads (process-wide; default: 1 with the worker on a CPU, which leaves the other cores to the rest of the frame; torch's choice without it)
     mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
     worker: bool = True  # segment each frame on a worker thread as it is read, overlapping the other stages (false: in semslam_segment)
     worker_ahead: int = Field(8, ge=1)  # at most this many frames handed to the worker and not yet taken; later ones are segmented on the spot
@@ -91,9 +91,10 @@ class YolactDetector:
         from semslam_plugins.yolact.weights import load_weights
 
         self.cfg: YolactConfig = validate_options(self.Config, options, self.name)
-        if self.cfg.threads:
-            torch.set_num_threads(self.cfg.threads)
         self.device = pick_device(self.cfg.device)
+        threads = self.cfg.threads or (1 if self.cfg.worker and self.device.type == "cpu" else None)
+        if threads:
+            torch.set_num_threads(threads)
         self.weights = Path(self.cfg.weights) if self.cfg.weights else DEFAULT_WEIGHTS
         self.model = load_weights(self.weights, self.device, self.cfg.input_size)
         opts = DetectOptions(
