@@ -340,8 +340,12 @@ class Pipeline:
                     journal.commit(self._durable_through(i))
                 log.warning("skipping frame %d: %s", i, err)
 
-            # guard.lookahead: each frame's odometry waits for that many later frames' checks
+            # guard.lookahead: each of the first frames' odometry waits for that many later frames' checks
             ahead = cfg.guard.lookahead if self.guard is not None else 0
+
+            def waiting(i: int) -> int:
+                """How many frames may still wait once frame ``i`` is checked."""
+                return ahead if i < start + cfg.guard.lookahead_frames else 0
 
             def finish(i: int, item: _Front | FrameError, later: list[_Front] | None) -> None:
                 nonlocal done
@@ -380,7 +384,7 @@ class Pipeline:
                 if isinstance(frame, FrameError):
                     if pending:
                         pending.append((i, frame))
-                        release(ahead if i < start + cfg.guard.lookahead_frames else 0)
+                        release(waiting(i))
                     else:
                         skip(i, frame)
                     continue
@@ -399,7 +403,7 @@ class Pipeline:
                 except FrameError as e:  # a stage read a deferred part of the frame (its labels) that is bad
                     front = e
                 pending.append((i, front))
-                release(ahead if i < start + cfg.guard.lookahead_frames else 0)
+                release(waiting(i))
                 stop.check()
             release(0)
         except KeyboardInterrupt as e:
