@@ -101,6 +101,15 @@ def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
 
 
+def _disks(shape: tuple[int, int], vi: np.ndarray, ui: np.ndarray, r: int) -> np.ndarray:
+    """Bool mask of the disks of radius ``r`` around the pixels (``vi``, ``ui``): where moving tracks are evidence."""
+    E = np.zeros(shape, np.uint8)
+    if len(vi):
+        E[vi, ui] = 1
+        E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    return E > 0
+
+
 def depth_segments(depth: np.ndarray, valid: np.ndarray, step_abs: float, step_rel: float) -> tuple[np.ndarray, np.ndarray]:
     """Label the regions of ``depth`` bounded by depth discontinuities (4-connected; 0: no segment).
 
@@ -187,12 +196,8 @@ class MaskGuard:
         structure = areas > o.structure_fraction * total
         # the motion evidence reaches this far: a segment is filled when the proposal and the
         # surroundings of its moving tracks cover enough of it, else only those parts are kept
-        E = np.zeros(P.shape, np.uint8)
-        if len(tl) and off.any():
-            E[vi[off], ui[off]] = 1
-            r = max(1, int(round(o.evidence_px * f)))
-            E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-        S = P | (E > 0)
+        r = max(1, int(round(o.evidence_px * f)))
+        S = P | _disks(P.shape, vi[off], ui[off], r)
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
@@ -337,7 +342,6 @@ class MaskGuard:
         if getattr(o, "lookahead", 0) > 0:
             open_ = fillable & ~dyn & ~static_ok
             open_[0] = False
-            r = max(1, int(round(o.evidence_px * f)))
             # every track the frame holds: the ones followed into it and the ones started on it
             # (the first frame has only those), each where it lies in this frame
             ids = motion.ids if len(motion.ids) == len(tl) else np.full(len(tl), -1, np.int64)
@@ -378,11 +382,8 @@ class MaskGuard:
         if not add.any():
             return decision
         # as for a fill: the proposal and the surroundings of those tracks must cover enough of the segment
-        E = np.zeros(rec.P.shape, np.uint8)
-        E[rec.vi[flagged], rec.ui[flagged]] = 1
-        E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rec.radius + 1, 2 * rec.radius + 1))) > 0
         areas = np.bincount(rec.labels.ravel(), minlength=nl)
-        S = rec.P | E
+        S = rec.P | _disks(rec.P.shape, rec.vi[flagged], rec.ui[flagged], rec.radius)
         whole = strong | (np.bincount(rec.labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1))
         nvalid = max(int(rec.valid.sum()), 1)
         total_on = max(int(rec.on.sum()), 1)
