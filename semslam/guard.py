@@ -101,6 +101,13 @@ def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
 
 
+def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row, on the guard's ``w x h`` grid, of track positions ``uv`` (motion px; ``f``: guard px per motion px)."""
+    u = np.clip(np.rint((uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
+    v = np.clip(np.rint((uv[:, 1] + 0.5) * f - 0.5).astype(int), 0, h - 1)
+    return u, v
+
+
 def _disks(shape: tuple[int, int], vi: np.ndarray, ui: np.ndarray, r: int) -> np.ndarray:
     """Bool mask of the disks of radius ``r`` around the pixels (``vi``, ``ui``): where moving tracks are evidence."""
     E = np.zeros(shape, np.uint8)
@@ -171,8 +178,7 @@ class MaskGuard:
         # tracks per segment
         h, w = depth.shape
         if motion.tracked:
-            ui = np.clip(np.rint((motion.uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
-            vi = np.clip(np.rint((motion.uv[:, 1] + 0.5) * f - 0.5).astype(int), 0, h - 1)
+            ui, vi = _pixels(motion.uv, f, w, h)
             tl = labels[vi, ui]
         else:
             ui = vi = tl = np.zeros(0, int)
@@ -339,7 +345,7 @@ class MaskGuard:
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
         self._remember(final_small, new_hold, depth, new_seen)
         ahead = None
-        if getattr(o, "lookahead", 0) > 0:
+        if o.lookahead > 0:
             open_ = fillable & ~dyn & ~static_ok
             open_[0] = False
             # every track the frame holds: the ones followed into it and the ones started on it
@@ -347,8 +353,7 @@ class MaskGuard:
             ids = motion.ids if len(motion.ids) == len(tl) else np.full(len(tl), -1, np.int64)
             off_ids = ids[off]
             if len(motion.new_ids):
-                nu = np.clip(np.rint((motion.new_uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
-                nv = np.clip(np.rint((motion.new_uv[:, 1] + 0.5) * f - 0.5).astype(int), 0, h - 1)
+                nu, nv = _pixels(motion.new_uv, f, w, h)
                 ui, vi = np.concatenate([ui, nu]), np.concatenate([vi, nv])
                 tl = np.concatenate([tl, labels[nv, nu]])
                 ids = np.concatenate([ids, motion.new_ids])
