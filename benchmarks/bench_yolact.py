@@ -129,10 +129,7 @@ def main() -> None:
                 m = Yolact(resnet50()).cuda().eval()
                 if half:
                     m = m.half()
-                p = Predictor(m, opts)
-                if half:
-                    orig = p.model.forward
-                    p.model.forward = lambda x, _f=orig: _f(x.half())  # type: ignore[method-assign]
+                p = Predictor(m, opts)  # runs in the weights' dtype
                 report[name] = {"input": 550, **time_predictor(p, images, args.frames, warmup=5, sync=torch.cuda.synchronize)}
                 print(f"R50    @ 550  {name[9:]:<9}: {report[name]['ms_per_frame_median']:7.1f} ms/frame  {report[name]['fps']:6.1f} fps")
     print(json.dumps(report, indent=2))

@@ -593,3 +593,81 @@ def test_boxes_are_integers_as_the_official_output(unseen_frames, shipped_detect
     assert ints.boxes.dtype == np.int64 and floats.boxes.dtype == np.float32
     assert np.array_equal(ints.boxes, np.trunc(floats.boxes).astype(np.int64))
     assert (ints.boxes[:, 2] <= 640).all() and (ints.boxes[:, 3] <= 480).all() and (ints.boxes >= 0).all()
+
+
+# -- fast inference: folded batch norms, channels-last, masks upsampled inside their boxes ---------
+
+
+def _calibrated_statistics(model: Yolact, size: int, seed: int = 0) -> None:
+    """Give every batch norm the statistics of a random batch and an affine away from the
+    identity, so that folding is no no-op and the activations stay of order one."""
+    g = torch.Generator().manual_seed(seed)
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in norms:
+        m.momentum = None  # running statistics = the mean over the batches seen
+        m.weight.data.copy_(torch.rand(m.num_features, generator=g) * 0.6 + 0.7)
+        m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.2)
+    model.train()
+    with torch.no_grad():
+        model(torch.randn(4, 3, size, size, generator=g))
+    model.eval()
+
+
+@pytest.mark.parametrize("variant", ["small", "effnet_lite0", "resnet50"])
+def test_the_inference_network_folds_every_batch_norm_and_computes_the_same_function(variant):
+    from semslam_plugins.yolact.model import inference_network
+
+    torch.manual_seed(0)
+    model = Yolact(make_arch(variant, input_size=128))
+    model.init_weights()
+    _calibrated_statistics(model, 128)
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    net = inference_network(model)
+    assert n_bn > 10 and not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == n_bn  # the model is left as it is
+    x = torch.randn(2, 3, 128, 128)
+    with torch.no_grad():
+        want, got = model(x), net(x.contiguous(memory_format=torch.channels_last))
+    assert torch.equal(got["priors"], want["priors"])
+    for k in ("loc", "conf", "mask", "proto"):  # float rounding only (it adds up over ResNet-50's 53 layers)
+        assert float((got[k] - want[k]).abs().max()) <= 1e-3 * max(float(want[k].abs().max()), 1.0), k
+
+
+def test_windowed_mask_assembly_is_the_full_upsampling():
+    import torch.nn.functional as F
+
+    from semslam_plugins.yolact.box_utils import crop
+    from semslam_plugins.yolact.detect import assemble_masks
+
+    g = torch.Generator().manual_seed(1)
+    # 6x / 8x up, a non-integer ratio, a proto grid larger than the output, boxes past the borders
+    for h, w, out_h, out_w in [(80, 80, 480, 640), (13, 17, 48, 64), (69, 69, 480, 640), (80, 80, 33, 41)]:
+        for _ in range(5):
+            proto = torch.relu(torch.randn(h, w, 32, generator=g))
+            coef = torch.randn(6, 32, generator=g) * 0.3
+            lo = torch.rand(6, 2, generator=g) * 1.2 - 0.1
+            boxes = torch.cat([lo, lo + torch.rand(6, 2, generator=g) * 0.6], 1)
+            soft = F.interpolate(crop(torch.sigmoid(proto @ coef.t()), boxes).permute(2, 0, 1)[None], (out_h, out_w), mode="bilinear", align_corners=False)[0]
+            for t in (0.3, 0.5):
+                full = assemble_masks(proto, coef, boxes, out_h, out_w, t)
+                win = assemble_masks(proto, coef, boxes, out_h, out_w, t, windowed=True)
+                assert full.any() and torch.equal(full, soft > t)
+                differ = win != full  # only where the upsampled value is the threshold to float rounding
+                assert int(differ.sum()) <= 2 and bool(((soft[differ] - t).abs() < 1e-5).all()), (h, w, out_h, out_w, t)
+
+
+def test_fast_inference_gives_the_official_detections_on_real_frames(unseen_frames, shipped_detector):
+    from semslam_plugins.yolact.detect import DetectOptions, Predictor
+
+    model = shipped_detector.model
+    official = Predictor(model, DetectOptions(score_threshold=0.15, fast=False))
+    fast = Predictor(model, DetectOptions(score_threshold=0.15))
+    assert fast.net is not model and official.net is model
+    n = 0
+    for frame in unseen_frames[:3]:
+        a, b = official(frame.rgb), fast(frame.rgb)
+        assert len(a) == len(b) and np.array_equal(a.classes, b.classes)
+        assert np.abs(a.scores - b.scores).max(initial=0) < 1e-4 and np.abs(a.boxes - b.boxes).max(initial=0) <= 1
+        assert (a.masks != b.masks).mean() < 1e-4 if len(a) else True
+        n += len(a)
+    assert n > 0

@@ -9,9 +9,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from semslam_plugins.yolact.box_utils import crop, decode, fast_nms
+from semslam_plugins.yolact.box_utils import _sanitize, crop, decode, fast_nms
 from semslam_plugins.yolact.config import PIXEL_MEAN_RGB, PIXEL_STD_RGB
-from semslam_plugins.yolact.model import Yolact
+from semslam_plugins.yolact.model import Yolact, inference_network
 
 
 @dataclass
@@ -76,6 +76,7 @@ class DetectOptions:
     mask_threshold: float = 0.5  # binarise sigmoid(mask) above this (official value; see model_mask_threshold)
     float_boxes: bool = False  # boxes as float pixels instead of the official integers (truncated)
     preprocess: str | None = None  # "official" or "cv2"; None: the model's own (see model_preprocessing)
+    fast: bool = True  # a copy of the network with batch norms folded, channels-last (model.inference_network), masks upsampled inside their boxes only (the same detections up to float rounding); False: the official arithmetic bit for bit
 
 
 def model_mask_threshold(model: Yolact, given: float | None = None) -> float:
@@ -109,20 +110,69 @@ def detect_one(out: dict[str, torch.Tensor], b: int, opts: DetectOptions):
     return b_boxes[:n], cls[:n], sc[:n], b_coef[:n]
 
 
-def assemble_masks(proto: torch.Tensor, coeffs: torch.Tensor, boxes: torch.Tensor, height: int, width: int, threshold: float = 0.5) -> torch.Tensor:
-    """``sigmoid(proto @ coeffs^T)`` cropped to the boxes, upsampled to ``height x width``, above ``threshold``."""
+def assemble_masks(proto: torch.Tensor, coeffs: torch.Tensor, boxes: torch.Tensor, height: int, width: int, threshold: float = 0.5, windowed: bool = False) -> torch.Tensor:
+    """``sigmoid(proto @ coeffs^T)`` cropped to the boxes, upsampled to ``height x width``, above ``threshold``.
+
+    ``windowed``: each mask is upsampled only over the output pixels whose bilinear taps reach
+    its (padded) box, with the taps of ``F.interpolate(..., align_corners=False)``; every other
+    pixel interpolates zeros and is off either way. The same masks up to float rounding, at a
+    fraction of the cost (an instance covers a part of the frame; the full upsampling writes
+    ``K x height x width`` floats).
+    """
     if len(coeffs) == 0:
         return torch.zeros(0, height, width, dtype=torch.bool, device=proto.device)
     masks = torch.sigmoid(proto @ coeffs.t())  # h x w x K
+    if windowed:
+        return _assemble_windowed(masks, boxes, height, width, threshold)
     masks = crop(masks, boxes).permute(2, 0, 1).unsqueeze(0)
     masks = F.interpolate(masks, size=(height, width), mode="bilinear", align_corners=False)[0]
     return masks > threshold
 
 
+def _bilinear_taps(n_in: int, n_out: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For each of ``n_out`` output positions: the two input indices and their weights, as
+    ``F.interpolate(mode="bilinear", align_corners=False)`` computes them (source
+    ``(d + 0.5) * n_in / n_out - 0.5``, clamped at 0; the second tap clamped to the last input)."""
+    scale = torch.tensor(n_in / n_out, dtype=torch.float32, device=device)
+    src = ((torch.arange(n_out, dtype=torch.float32, device=device) + 0.5) * scale - 0.5).clamp(min=0)
+    i0 = src.long().clamp(max=n_in - 1)
+    i1 = (i0 + 1).clamp(max=n_in - 1)
+    w1 = src - i0.float()
+    return i0, i1, 1 - w1, w1
+
+
+def _assemble_windowed(masks: torch.Tensor, boxes: torch.Tensor, height: int, width: int, threshold: float) -> torch.Tensor:
+    """:func:`assemble_masks` with ``windowed``: ``masks`` is ``h x w x K`` after the sigmoid."""
+    h, w, k = masks.shape
+    dev = masks.device
+    y0, y1, ywa, ywb = _bilinear_taps(h, height, dev)
+    x0, x1, xwa, xwb = _bilinear_taps(w, width, dev)
+    bx1, bx2 = _sanitize(boxes[:, 0], boxes[:, 2], w, 1)  # crop's padded box, in proto pixels
+    by1, by2 = _sanitize(boxes[:, 1], boxes[:, 3], h, 1)
+    cols = torch.arange(w, device=dev, dtype=boxes.dtype)
+    rows = torch.arange(h, device=dev, dtype=boxes.dtype)
+    col_in = (cols[None, :] >= bx1[:, None]) & (cols[None, :] < bx2[:, None])  # K x w
+    row_in = (rows[None, :] >= by1[:, None]) & (rows[None, :] < by2[:, None])  # K x h
+    out = torch.zeros(k, height, width, dtype=torch.bool, device=dev)
+    col_need = (col_in[:, x0] | col_in[:, x1]).cpu().numpy()  # K x width: a tap inside the box
+    row_need = (row_in[:, y0] | row_in[:, y1]).cpu().numpy()
+    for i in range(k):
+        cs, rs = np.flatnonzero(col_need[i]), np.flatnonzero(row_need[i])
+        if not len(cs) or not len(rs):
+            continue
+        c, r = slice(int(cs[0]), int(cs[-1]) + 1), slice(int(rs[0]), int(rs[-1]) + 1)
+        m = masks[:, :, i] * (row_in[i][:, None] & col_in[i][None, :]).to(masks.dtype)  # crop
+        top, bottom = m[y0[r]], m[y1[r]]  # rows of the two vertical taps, n_rows x w
+        xa, xb = x0[c], x1[c]
+        val = ywa[r, None] * (xwa[c] * top[:, xa] + xwb[c] * top[:, xb]) + ywb[r, None] * (xwa[c] * bottom[:, xa] + xwb[c] * bottom[:, xb])
+        out[i, r, c] = val > threshold
+    return out
+
+
 def postprocess(out: dict[str, torch.Tensor], b: int, height: int, width: int, opts: DetectOptions) -> Detections:
     """Full detections for batch item ``b``: boxes in pixels, full-resolution boolean masks."""
     boxes, cls, sc, coef = detect_one(out, b, opts)
-    masks = assemble_masks(out["proto"][b], coef, boxes, height, width, opts.mask_threshold)
+    masks = assemble_masks(out["proto"][b], coef, boxes, height, width, opts.mask_threshold, windowed=opts.fast)
     scale = torch.tensor([width, height, width, height], dtype=boxes.dtype, device=boxes.device)
     px = (boxes * scale).clamp(min=0)
     px[:, 0::2] = px[:, 0::2].clamp(max=width)
@@ -137,28 +187,37 @@ def postprocess(out: dict[str, torch.Tensor], b: int, height: int, width: int, o
 
 
 class Predictor:
-    """Runs a :class:`Yolact` on RGB images, on its device."""
+    """Runs a :class:`Yolact` on RGB images, on its device, in the dtype of its weights.
+
+    With ``opts.fast`` (the default) the network run is :func:`inference_network`'s copy of the
+    model (batch norms folded, channels-last: about a fifth less time on a CPU, the same
+    detections up to float rounding); ``model`` is left as it is.
+    """
 
     def __init__(self, model: Yolact, opts: DetectOptions | None = None) -> None:
         self.model = model.eval()
         self.opts = opts or DetectOptions()
-        self.device = next(model.parameters()).device
+        first = next(model.parameters())
+        self.device, self.dtype = first.device, first.dtype
+        self.net = inference_network(model) if self.opts.fast else self.model
+        self.memory_format = torch.channels_last if self.opts.fast else torch.contiguous_format
         self.size = model.arch.input_size
         self.preprocessing = model_preprocessing(model, self.opts.preprocess)
+
+    def _forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = x.to(self.device, self.dtype).contiguous(memory_format=self.memory_format)
+        return {k: v.float() for k, v in self.net(x).items()}
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray) -> Detections:
         h, w = rgb.shape[:2]
-        x = preprocess(rgb, self.size, self.preprocessing).unsqueeze(0).to(self.device)
-        out = self.model(x)
-        out = {k: v.float() for k, v in out.items()}
+        out = self._forward(preprocess(rgb, self.size, self.preprocessing).unsqueeze(0))
         return postprocess(out, 0, h, w, self.opts)
 
     @torch.no_grad()
     def batch(self, images: list[np.ndarray]) -> list[Detections]:
         if not images:
             return []
-        x = torch.stack([preprocess(im, self.size, self.preprocessing) for im in images]).to(self.device)
-        out = self.model(x)
+        out = self._forward(torch.stack([preprocess(im, self.size, self.preprocessing) for im in images]))
         out = {k: v.float() for k, v in out.items()}
         return [postprocess(out, i, im.shape[0], im.shape[1], self.opts) for i, im in enumerate(images)]

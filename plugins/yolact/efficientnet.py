@@ -97,6 +97,8 @@ class MBConvBlock(nn.Module):
     """Inverted residual: 1x1 expansion (absent when ``expand == 1``), depthwise KxK with the
     stride, 1x1 linear projection; identity skip when the stride is 1 and the width is kept."""
 
+    conv_bn = (("_expand_conv", "_bn0"), ("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2"))  # for fold_batchnorm
+
     def __init__(self, c_in: int, c_out: int, kernel: int, stride: int, expand: int) -> None:
         super().__init__()
         mid = c_in * expand
@@ -139,6 +141,7 @@ class EfficientNetLite0Backbone(nn.Module):
     """
 
     out_channels = FEATURE_CHANNELS[1:]
+    conv_bn = (("_conv_stem", "_bn0"),)
 
     def __init__(self, official_input: bool = True) -> None:
         super().__init__()
@@ -170,6 +173,8 @@ class EfficientNetLite0Backbone(nn.Module):
 class EfficientNetLite0(EfficientNetLite0Backbone):
     """The ImageNet classifier: the trunk, a 1x1 convolution to 1280 channels, global
     average pooling and a linear layer to ``num_classes`` logits."""
+
+    conv_bn = (("_conv_stem", "_bn0"), ("_conv_head", "_bn1"))
 
     def __init__(self, num_classes: int = 1000) -> None:
         super().__init__(official_input=False)

@@ -24,6 +24,7 @@ class Bottleneck(nn.Module):
     """ResNet bottleneck (1x1, 3x3 with the stride, 1x1 x4), as in ResNet v1.5."""
 
     expansion = 4
+    conv_bn = (("conv1", "bn1"), ("conv2", "bn2"), ("conv3", "bn3"))  # for fold_batchnorm
 
     def __init__(self, inplanes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None) -> None:
         super().__init__()
@@ -48,6 +49,7 @@ class BasicBlock(nn.Module):
     """Two 3x3 convolutions (ResNet-18 style), the stride on the first."""
 
     expansion = 1
+    conv_bn = (("conv1", "bn1"), ("conv2", "bn2"))
 
     def __init__(self, inplanes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None) -> None:
         super().__init__()
@@ -67,6 +69,8 @@ class BasicBlock(nn.Module):
 
 class ResNetBackbone(nn.Module):
     """ResNet trunk returning C3, C4, C5 (strides 8, 16, 32)."""
+
+    conv_bn = (("conv1", "bn1"),)
 
     def __init__(self, arch: YolactArch) -> None:
         super().__init__()
@@ -276,6 +280,51 @@ class Yolact(nn.Module):
             for blk in blocks:
                 last = blk.bn3 if isinstance(blk, Bottleneck) else blk.bn2
                 nn.init.zeros_(last.weight)
+
+
+def _conv_bn_pairs(module: nn.Module) -> list[tuple[str, str]]:
+    """The (convolution, batch norm) child names of ``module`` whose norm takes the
+    convolution's output directly: the module's own ``conv_bn`` list, or consecutive
+    ``Conv2d``, ``BatchNorm2d`` children of an ``nn.Sequential``."""
+    if isinstance(module, nn.Sequential):
+        names = list(module._modules)
+        return [(a, b) for a, b in zip(names, names[1:]) if isinstance(module._modules[a], nn.Conv2d) and isinstance(module._modules[b], nn.BatchNorm2d)]
+    return list(getattr(module, "conv_bn", ()))
+
+
+def fold_batchnorm(model: nn.Module) -> int:
+    """Fold every batch norm that follows a convolution into that convolution's weights and
+    bias, in place, and replace the norm with ``nn.Identity``; return how many were folded.
+
+    For inference only (the running statistics become constants): the network computes the same
+    function up to float rounding, with one pass over each feature map fewer. Every
+    ``BatchNorm2d`` of the YOLACT networks here follows a convolution; one that does not is
+    left as it is.
+    """
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    n = 0
+    for module in list(model.modules()):
+        for conv_name, bn_name in _conv_bn_pairs(module):
+            conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+            if not isinstance(conv, nn.Conv2d) or not isinstance(bn, nn.BatchNorm2d):
+                continue  # absent in this configuration (an MBConv block without expansion)
+            setattr(module, conv_name, fuse_conv_bn_eval(conv.eval(), bn.eval()))
+            setattr(module, bn_name, nn.Identity())
+            n += 1
+    return n
+
+
+def inference_network(model: Yolact) -> Yolact:
+    """A copy of ``model`` for inference: batch norms folded (:func:`fold_batchnorm`), weights
+    in channels-last memory order (the layout oneDNN and cuDNN convolve fastest), eval mode.
+    The model itself is left as it is."""
+    import copy
+
+    dtype = next(model.parameters()).dtype
+    net = copy.deepcopy(model).eval().float()  # folded in float32 even for a half model
+    fold_batchnorm(net)
+    return net.to(dtype=dtype, memory_format=torch.channels_last)
 
 
 def count_parameters(model: nn.Module, include_training_only: bool = False) -> int:
