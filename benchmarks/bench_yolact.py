@@ -5,7 +5,11 @@ mask assembly at full resolution) on synthetic frames. ResNet-50 runs with
 random weights (the official checkpoint is not shipped); its speed does not
 depend on the weights. On CUDA (when present) ResNet-50 is also timed in fp16.
 
-    python benchmarks/bench_yolact.py [--frames 30] [--threads N] [--skip-resnet]
+    python benchmarks/bench_yolact.py [--frames 30] [--threads N] [--skip-resnet] [--official]
+
+The detector path is the default fast one (batch norms folded, channels-last, masks upsampled
+inside their boxes: ``DetectOptions.fast``); ``--official`` times the official arithmetic
+(``fast=False``) instead.
 
 With ``--accuracy DIR`` (repeatable: COCO folders of ``semslam yolact render``, e.g. movers
 composited into real frames that no model was trained on) it prints, for each set and each
@@ -101,6 +105,7 @@ def main() -> None:
     ap.add_argument("--f1-score", type=float, default=0.4, help="with --accuracy: the score threshold of the person mask F1")
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
+    ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -110,10 +115,10 @@ def main() -> None:
             print(json.dumps({"accuracy": acc}, indent=2))
             return
     images = frames(args.frames)
-    report: dict = {"torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(), "frame": "640x480"}
+    report: dict = {"torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(), "frame": "640x480", "fast": not args.official}
 
     small = load_weights(args.weights)
-    opts = DetectOptions(score_threshold=0.15, top_k=30)  # the detector plugin's defaults
+    opts = DetectOptions(score_threshold=0.15, top_k=30, fast=not args.official)  # the detector plugin's defaults
     report["small_cpu"] = {"input": small.arch.input_size, "params_M": round(count_parameters(small) / 1e6, 2), **time_predictor(Predictor(small, opts), images, args.frames)}
     print(f"small  @ {small.arch.input_size}  CPU : {report['small_cpu']['ms_per_frame_median']:7.1f} ms/frame  {report['small_cpu']['fps']:6.1f} fps")
 

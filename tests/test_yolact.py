@@ -671,3 +671,7 @@ def test_fast_inference_gives_the_official_detections_on_real_frames(unseen_fram
         assert (a.masks != b.masks).mean() < 1e-4 if len(a) else True
         n += len(a)
     assert n > 0
+    from semslam_plugins.yolact import YolactDetector
+
+    plain = YolactDetector({"device": "cpu", "fast": False})  # the detector's option
+    assert plain.predictor.net is plain.model and shipped_detector.predictor.net is not shipped_detector.model

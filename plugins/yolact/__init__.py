@@ -73,6 +73,7 @@ class YolactConfig(BaseModel):
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
     threads: int | None = Field(None, ge=1)  # torch CPU threads (process-wide; default: 1 with the worker on a CPU, which leaves the other cores to the rest of the frame; torch's choice without it)
     mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
+    fast: bool = True  # batch norms folded, channels-last, masks upsampled inside their boxes (the same detections up to float rounding; false: the official arithmetic bit for bit)
     worker: bool = True  # segment each frame on a worker thread as it is read, overlapping the other stages (false: in semslam_segment)
     worker_ahead: int = Field(8, ge=1)  # at most this many frames handed to the worker and not yet taken; later ones are segmented on the spot
 
@@ -103,6 +104,7 @@ class YolactDetector:
             score_threshold=self.cfg.score_threshold,
             top_k=self.cfg.top_k,
             mask_threshold=model_mask_threshold(self.model, self.cfg.mask_threshold),
+            fast=self.cfg.fast,
         )
         self.predictor = Predictor(self.model, opts)
         self._half = self.device.type == "cuda"
