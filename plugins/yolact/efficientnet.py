@@ -88,9 +88,28 @@ class SameConv2d(nn.Conv2d):
         k, s = self.kernel_size[0], self.stride[0]
         ph = max((-(-ih // s) - 1) * s + k - ih, 0)
         pw = max((-(-iw // s) - 1) * s + k - iw, 0)
-        if ph or pw:
+        if ph % 2 == 0 and pw % 2 == 0:  # symmetric: the convolution pads itself, no padded copy
+            return F.conv2d(x, self.weight, self.bias, self.stride, (ph // 2, pw // 2), self.dilation, self.groups)
+        if torch.is_grad_enabled():
             x = F.pad(x, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2))
+        else:
+            x = _zero_pad(x, ph // 2, ph - ph // 2, pw // 2, pw - pw // 2)
         return super().forward(x)
+
+
+def _zero_pad(x: torch.Tensor, top: int, bottom: int, left: int, right: int) -> torch.Tensor:
+    """``F.pad(x, (left, right, top, bottom))`` in ``x``'s memory format, writing each element
+    once (``F.pad`` of a channels-last tensor fills the whole result first, at several times
+    the cost)."""
+    n, c, h, w = x.shape
+    fmt = torch.channels_last if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous() else torch.contiguous_format
+    out = torch.empty((n, c, h + top + bottom, w + left + right), dtype=x.dtype, device=x.device, memory_format=fmt)
+    out[:, :, :top].zero_()
+    out[:, :, top + h :].zero_()
+    out[:, :, top : top + h, :left].zero_()
+    out[:, :, top : top + h, left + w :].zero_()
+    out[:, :, top : top + h, left : left + w] = x
+    return out
 
 
 class MBConvBlock(nn.Module):

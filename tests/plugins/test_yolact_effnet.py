@@ -224,3 +224,24 @@ def test_pixel_f1_counts_pixels_over_the_set():
     assert hi["precision"] == pytest.approx(0.25) and hi["recall"] == pytest.approx(0.5) and hi["f1"] == pytest.approx(1 / 3)
     lo = f["11"]["0.15"]  # the union of both detections covers the truth: tp 20, fp 10 + 20
     assert lo["recall"] == pytest.approx(1.0) and lo["precision"] == pytest.approx(0.4)
+
+
+@pytest.mark.parametrize("stride,kernel", [(1, 3), (1, 5), (2, 3), (2, 5)])
+def test_same_padding_is_tensorflow_same_in_both_memory_formats(stride, kernel):
+    import torch.nn.functional as F
+
+    from semslam_plugins.yolact.efficientnet import SameConv2d
+
+    torch.manual_seed(0)
+    conv = SameConv2d(6, 6, kernel, stride=stride, groups=6)
+    for h, w in [(20, 20), (21, 20), (17, 23)]:
+        x = torch.randn(2, 6, h, w)
+        # TensorFlow SAME: output ceil(size / stride), the odd extra padding at the bottom / right
+        ph = max((-(-h // stride) - 1) * stride + kernel - h, 0)
+        pw = max((-(-w // stride) - 1) * stride + kernel - w, 0)
+        want = F.conv2d(F.pad(x, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)), conv.weight, None, stride, 0, 1, 6)
+        assert want.shape[-2:] == (-(-h // stride), -(-w // stride))
+        with torch.no_grad():
+            for fmt in (torch.contiguous_format, torch.channels_last):  # inference: own padding / copy
+                assert torch.allclose(conv(x.contiguous(memory_format=fmt)), want, atol=1e-5), (h, w, fmt)
+        assert torch.allclose(conv(x), want, atol=1e-5)  # training (autograd) path
