@@ -675,3 +675,24 @@ def test_fast_inference_gives_the_official_detections_on_real_frames(unseen_fram
 
     plain = YolactDetector({"device": "cpu", "fast": False})  # the detector's option
     assert plain.predictor.net is plain.model and shipped_detector.predictor.net is not shipped_detector.model
+
+
+def test_eval_on_the_training_split_takes_exactly_its_images(tmp_path):
+    from typer.testing import CliRunner
+
+    from semslam.apps.cli import app
+    from semslam_plugins.yolact.data import CocoIndex, split_indices
+
+    data = make_toy_set(tmp_path / "toy", n=24)  # 12 scenes of two images
+    torch.manual_seed(0)
+    m = Yolact(make_arch("small", class_names=["box", "person"], input_size=128))
+    m.init_weights()
+    weights = save_weights(m, tmp_path / "w.pt")
+    train_idx, val_idx = split_indices(CocoIndex(data).records, 0.15, 0)
+    assert val_idx and train_idx
+    for split, want in (("val", len(val_idx)), ("train", len(train_idx)), ("all", 24)):
+        r = CliRunner().invoke(app, ["yolact", "eval", str(weights), str(data), "--split", split, "--out", str(tmp_path / split)])
+        assert r.exit_code == 0, r.output
+        assert json.loads((tmp_path / split / "metrics.json").read_text())["images"] == want
+    r = CliRunner().invoke(app, ["yolact", "eval", str(weights), str(data), "--split", "test"])
+    assert r.exit_code == 2 and "expected all, val or train" in r.output

@@ -50,6 +50,12 @@ def _open_unit(value: Optional[float]) -> Optional[float]:
     return value
 
 
+def _split_name(value: str) -> str:
+    if value not in ("all", "val", "train"):
+        raise typer.BadParameter(f"{value!r}: expected all, val or train")
+    return value
+
+
 @app.command()
 def render(
     out_dir: Path = typer.Argument(..., help="folder to write images/ and annotations.json into"),
@@ -167,6 +173,8 @@ def evaluate_cmd(
         None, "--preprocess", callback=_preprocessing, help="official (float bilinear, as the official FastBaseTransform) or cv2 (default: the weights file's, else official)"
     ),
     device: str = typer.Option("auto", "--device"),
+    split: str = typer.Option("all", "--split", callback=_split_name, help="all | val | train: the images of the training's split by scene (85/15, as `semslam yolact train` with --seed)"),
+    seed: int = typer.Option(0, "--seed", help="with --split: the split seed the training used"),
 ) -> None:
     """Mask / box AP (COCOeval), per class, and a precision-recall curve over confidence thresholds."""
     from semslam_plugins.yolact.evaluate import eval_options, evaluate
@@ -174,11 +182,21 @@ def evaluate_cmd(
     from semslam_plugins.yolact.weights import load_weights
 
     _setup_logging()
-    out = out or weights.parent / f"eval_{data_dir.name}"
+    out = out or weights.parent / f"eval_{data_dir.name}{'' if split == 'all' else '_' + split}"
     with user_errors():
+        indices = None
+        if split != "all":
+            from semslam import EvaluationError
+            from semslam_plugins.yolact.data import CocoIndex, split_indices
+            from semslam_plugins.yolact.train import TrainOptions
+
+            train_idx, val_idx = split_indices(CocoIndex(data_dir).records, TrainOptions.val_fraction, seed)
+            indices = val_idx if split == "val" else train_idx
+            if not indices:
+                raise EvaluationError(f"{data_dir}: the {split} split is empty (one scene, or no scene names in annotations.json)")
         model = load_weights(weights, pick_device(device))
         with console.status("evaluating") as status:
-            m = evaluate(model, data_dir, out, opts=eval_options(model, score_threshold, mask_threshold, preprocess), progress=lambda i, n: status.update(f"image {i}/{n}"))
+            m = evaluate(model, data_dir, out, indices=indices, opts=eval_options(model, score_threshold, mask_threshold, preprocess), progress=lambda i, n: status.update(f"image {i}/{n}"))
     t = Table(title=f"{weights.name} on {data_dir}")
     for col in ("class", "instances", "mask AP", "mask AP50", "box AP", "box AP50"):
         t.add_column(col)

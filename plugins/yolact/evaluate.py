@@ -84,7 +84,8 @@ def _run(model: Yolact, index: CocoIndex, indices: list[int], opts: DetectOption
 
 def _cocoeval(gt: COCO, results: list[dict], iou_type: str, cat_ids: list[int], names: list[str]) -> dict[str, Any]:
     if not results:
-        return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0, "per_class": {n: {"AP": 0.0, "AP50": 0.0} for n in names}}
+        # no detections at all: every AP is 0, the instances are still counted (the CLI's table lists them)
+        return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0, "per_class": {n: {"AP": 0.0, "AP50": 0.0, "instances": len(gt.getAnnIds(catIds=[c]))} for c, n in zip(cat_ids, names)}}
     with contextlib.redirect_stdout(io.StringIO()):
         dt = gt.loadRes(results)
         ev = COCOeval(gt, dt, iou_type)
