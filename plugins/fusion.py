@@ -15,7 +15,9 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
   cover ``fusion.instance_overlap`` of it. A dynamic instance joins the fused mask whole (every
   pixel but those far from its median depth, ``fusion.depth_gate_m`` / ``depth_gate_rel``: a
   coarse mask's spill onto the wall behind); on a static one, the motion pixels are dropped
-  (``fusion.instance_veto``);
+  (``fusion.instance_veto``) when they cover less than ``fusion.veto_cover`` (a tenth) of it:
+  noise on a still chair goes, while the moving edges of a box the segmenter calls a box stay
+  (too little of it moves to mask it whole, too much to be noise);
 * motion pixels outside every judged instance pass through while the motion masks are trusted,
   and only within ``fusion.near_px`` of a dynamic region while they are not.
 
@@ -162,10 +164,12 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
         if not area:
             continue
         need = opts.confirm_overlap if mover else opts.instance_overlap
-        if trusted and int((motion[box] & region).sum()) >= need * area:
+        moved = int((motion[box] & region).sum()) if trusted else 0
+        if moved >= need * area and trusted:
             dynamic[box] |= region
-        else:  # still, or only noisy motion on it: no evidence that a chair moves
+        elif moved < opts.veto_cover * area:  # still, or only noisy motion on it: no evidence that a chair moves
             still[box] |= m
+        # else: too little of it moves to move it whole, too much to call noise: its motion pixels stay
     outside = motion & ~covered
     if not trusted:
         outside &= _grow(dynamic, opts.near_px)

@@ -123,7 +123,8 @@ class FusionOptions(_Model):
     # an instance of these classes outside the segmenter's own mask is dynamic when confirm_overlap of it moves (default: semslam.MOVING_CLASS_NAMES)
     moving_classes: list[str] = Field(default_factory=lambda: list(__import__("semslam.classes", fromlist=["_"]).MOVING_CLASS_NAMES))
     instance_overlap: float = Field(0.5, ge=0.0, le=1.0)  # ... one of another class when the (trusted) motion masks cover this fraction of it
-    instance_veto: bool = True  # drop the motion pixels on an instance judged static
+    instance_veto: bool = True  # drop the motion pixels on an instance judged static ...
+    veto_cover: float = Field(0.1, ge=0.0, le=1.0)  # ... unless they cover at least this fraction of it (a part of it moves, or its class is wrong; 1: always dropped)
     # the motion masks are trusted (they confirm instances; kept outside instances) while this share of their pixels lies on or near the segmenter's movers (0: always; the mask guard checks them against the camera motion)
     motion_trust: float = Field(0.0, ge=0.0, le=1.0)
     trust_min_px: int = Field(3000, ge=1)  # a frame's share counts when the motion masks hold this many pixels

@@ -50,7 +50,20 @@ def test_chair_with_motion_on_part_of_it_is_masked_whole():
     assert np.array_equal(run(motion, [inst("chair", chair)], instance_overlap=0.25), chair)  # 30 % of it moves: the whole chair
     half = box(20, 38, 40, 70)  # 60 %: over the default instance_overlap (0.5)
     assert np.array_equal(run(half, [inst("chair", chair)]), chair)
-    assert np.array_equal(run(motion, [inst("chair", chair)]), np.zeros(SHAPE, bool))  # 30 % is under the default: static, its motion dropped
+    # 30 % is under the default instance_overlap: not moved whole, but too much to be noise (veto_cover): its motion stays
+    assert np.array_equal(run(motion, [inst("chair", chair)]), motion)
+    assert not run(motion, [inst("chair", chair)], veto_cover=1.0).any()  # every motion pixel on a static instance dropped
+
+
+def test_a_box_the_segmenter_calls_static_keeps_the_motion_on_it():
+    # a box sliding sideways: the motion detector sees its leading and trailing edges (25 % of it),
+    # the segmenter a box, not a mover; too little moves to mask the box whole, too much to be noise
+    crate = box(15, 45, 20, 60)  # 1200 px
+    edges = box(15, 45, 20, 25) | box(15, 45, 55, 60)  # 300 px
+    assert np.array_equal(run(edges, [inst("box", crate)]), edges)
+    speck = box(28, 31, 38, 42)  # 1 %: noise, dropped
+    assert not run(speck, [inst("box", crate)]).any()
+    assert not run(edges, [inst("box", crate)], veto_cover=0.3).any()  # under the option's share: dropped
 
 
 def test_chair_without_motion_is_not_masked_and_its_noise_is_dropped():
@@ -84,8 +97,9 @@ def test_a_dynamic_instance_is_filled_without_its_spill_onto_the_wall():
     depth[22:50, 42:68] = 1.5  # the chair, 1.5 m away; the mask's rim lies on the wall
     out = run(box(20, 50, 40, 70), [inst("chair", chair)], depth=depth, instance_veto=True)
     assert out[22:50, 42:68].all()
-    out = run(box(30, 45, 45, 65), [inst("chair", chair)], depth=depth)  # 300 of the 728 chair pixels move (41 %) ...
-    assert not out.any()  # ... under 0.5: static
+    part = box(30, 45, 45, 65)  # 300 of the 728 chair pixels move (41 %) ...
+    out = run(part, [inst("chair", chair)], depth=depth)
+    assert np.array_equal(out, part)  # ... under 0.5: not filled whole, only the motion itself stays
     out = run(box(22, 45, 42, 68), [inst("chair", chair)], depth=depth)  # 598 of 728 (82 %): the chair, not the wall rim
     assert out[22:50, 42:68].all() and not out[20:22, 40:70].any() and not out[:, 40:42].any()
 
