@@ -165,7 +165,7 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
             continue
         need = opts.confirm_overlap if mover else opts.instance_overlap
         moved = int((motion[box] & region).sum()) if trusted else 0
-        if moved >= need * area and trusted:
+        if trusted and moved >= need * area:
             dynamic[box] |= region
         elif moved < opts.veto_cover * area:  # still, or only noisy motion on it: no evidence that a chair moves
             still[box] |= m

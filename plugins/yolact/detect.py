@@ -219,5 +219,4 @@ class Predictor:
         if not images:
             return []
         out = self._forward(torch.stack([preprocess(im, self.size, self.preprocessing) for im in images]))
-        out = {k: v.float() for k, v in out.items()}
         return [postprocess(out, i, im.shape[0], im.shape[1], self.opts) for i, im in enumerate(images)]
