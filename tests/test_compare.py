@@ -83,8 +83,9 @@ def test_worker_processes_give_the_same_numbers(sequential, tmp_path):
         for k in NUMBERS:
             x, y = a[key][k], b[key][k]
             # ground truth and the masks are exact; Open3D's multi-threaded reductions make its poses vary
-            # slightly between any two runs (sub-percent on ATE/RPE), in one process or in workers
-            tol = 2e-2 if key[1] == "open3d" and k.startswith(("ate", "rpe")) else 1e-12
+            # between any two runs, in one process or in workers: sub-percent on ATE/RPE on an idle
+            # machine, up to 9 % (1.1 mm of ATE on these 6 frames) on a loaded 2-core one
+            tol = 0.15 if key[1] == "open3d" and k.startswith(("ate", "rpe")) else 1e-12
             assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=tol, abs_tol=1e-12)), (key, k, x, y)
     assert not (tmp_path / "par" / ".frames").exists()  # the shared frame cache is removed
     assert len(par.rows) == 4
