@@ -84,9 +84,10 @@ def test_worker_processes_give_the_same_numbers(sequential, tmp_path):
             x, y = a[key][k], b[key][k]
             # ground truth and the masks are exact; Open3D's multi-threaded reductions make its poses vary
             # between any two runs, in one process or in workers: sub-percent on ATE/RPE on an idle
-            # machine, up to 9 % (1.1 mm of ATE on these 6 frames) on a loaded 2-core one
-            tol = 0.15 if key[1] == "open3d" and k.startswith(("ate", "rpe")) else 1e-12
-            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=tol, abs_tol=1e-12)), (key, k, x, y)
+            # machine, up to 4 mm of RPE (14 against 18 mm) on these 6 frames on a loaded 2-core one,
+            # so its ATE/RPE are held to 1 cm (a wrong frame or mask moves them by far more)
+            rel, absolute = (0.0, 1e-2) if key[1] == "open3d" and k.startswith(("ate", "rpe")) else (1e-12, 1e-12)
+            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=rel, abs_tol=absolute)), (key, k, x, y)
     assert not (tmp_path / "par" / ".frames").exists()  # the shared frame cache is removed
     assert len(par.rows) == 4
     # the workers read the frames from the disk cache: the intrinsics keep where they came from
