@@ -157,7 +157,17 @@ def loop_frames():
     from semslam.sim import SyntheticSequence
 
     seq = SyntheticSequence(SyntheticOptions(seed=2, frames=90, width=160, height=120, people=1, loop=True))
-    return CachedSource([seq.frame(i) for i in range(90)], seq.intrinsics, seq.description)  # rendered once, shared by the runs
+    # depth noise of a structured-light sensor (sigma 3 mm at 1 m, growing with the square of the
+    # depth): exact depth leaves the odometry so little drift (7-12 mm over the loop, varying from
+    # run to run with Open3D's threading) that closing the loop cannot be told from chance
+    rng = np.random.default_rng(0)
+    frames = []
+    for i in range(90):
+        f = seq.frame(i)
+        d = f.depth
+        f.depth = np.where(d > 0, d + 0.003 * d * d * rng.standard_normal(d.shape), 0).astype(d.dtype)
+        frames.append(f)
+    return CachedSource(frames, seq.intrinsics, seq.description)  # rendered once, shared by the runs
 
 
 def _end_point_error(out_dir, frames) -> float:
@@ -176,7 +186,7 @@ def test_loop_closure_reduces_end_point_error(tmp_path, loop_frames):
     assert kg["loop_closures"] >= 1 and kg["optimisations"] >= 1
     assert without.metrics["keyframe_graph"]["loop_closures"] == 0
     a, b = _end_point_error(with_loop.out_dir, loop_frames), _end_point_error(without.out_dir, loop_frames)
-    assert a < b, (a, b)
+    assert a < 0.7 * b, (a, b)  # 6-8 mm against 18-26 mm over repeated runs
     # the loop pairs frames far apart in time
     assert all(abs(i - j) >= 30 for i, j in kg["loop_pairs_frames"])
     m = json.loads((with_loop.out_dir / "metrics.json").read_text())
