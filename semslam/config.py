@@ -253,6 +253,7 @@ class RunConfig(BaseSettings):
     recording: RecordingOptions = Field(default_factory=RecordingOptions)
     components: dict[str, dict[str, Any]] = Field(default_factory=dict)  # per-component options by name
     blas_threads: int = Field(1, ge=0)  # BLAS threads (numpy's and OpenCV's OpenBLAS) during a run; 0: the libraries' own default
+    deterministic: bool = False  # the same frames and options give the same numbers: Open3D on one thread during the run (its multi-threaded reductions differ in the last bits from run to run, and the odometry amplifies them); ORB-SLAM3 runs threads of its own and still varies
 
     @field_validator("detectors", "writers", "plugins", mode="before")
     @classmethod

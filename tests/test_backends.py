@@ -179,15 +179,32 @@ def _end_point_error(out_dir, frames) -> float:
 
 def test_loop_closure_reduces_end_point_error(tmp_path, loop_frames):
     opts = {"depth_max": 7.0, "scale": 1.0}
-    common = dict(source="synthetic", detectors=["oracle"], odometry="keyframe_graph", source_obj=loop_frames)
+    common = dict(source="synthetic", detectors=["oracle"], odometry="keyframe_graph", source_obj=loop_frames, deterministic=True)
     with_loop = _run(tmp_path, "loop", components={"keyframe_graph": opts}, **common)
     without = _run(tmp_path, "open", components={"keyframe_graph": {**opts, "loop_closure": False}}, **common)
     kg = with_loop.metrics["keyframe_graph"]
     assert kg["loop_closures"] >= 1 and kg["optimisations"] >= 1
     assert without.metrics["keyframe_graph"]["loop_closures"] == 0
     a, b = _end_point_error(with_loop.out_dir, loop_frames), _end_point_error(without.out_dir, loop_frames)
-    assert a < 0.7 * b, (a, b)  # 6-8 mm against 18-26 mm over repeated runs
+    assert a < 0.7 * b, (a, b)  # 6.7 against 26.6 mm (one thread; 6-8 against 18-26 mm over multi-threaded runs)
     # the loop pairs frames far apart in time
     assert all(abs(i - j) >= 30 for i, j in kg["loop_pairs_frames"])
     m = json.loads((with_loop.out_dir / "metrics.json").read_text())
     assert m["keyframe_graph"]["loop_closures"] == kg["loop_closures"]
+
+
+def test_deterministic_runs_repeat_exactly_and_leave_open3d_as_they_found_it(tmp_path):
+    import open3d as o3d
+
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=2, frames=30, width=160, height=120, people=1))
+    frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
+    before = o3d.utility.get_max_threads()
+    poses = []
+    for k in range(3):
+        s = _run(tmp_path, f"d{k}", source="synthetic", detectors=["lk_vibe_rgbd"], odometry="open3d", source_obj=frames, deterministic=True)
+        assert s.metrics["frames"] == 30 and s.metrics["ate_rmse_m"] < 0.05
+        poses.append(read_trajectory(s.out_dir / "trajectory.tum")[1])
+        assert o3d.utility.get_max_threads() == before  # the limit lasts for the run only
+    assert all(np.array_equal(poses[0], p) for p in poses[1:])

@@ -18,7 +18,8 @@ NUMBERS = ("frames", "ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_m", "rp
 
 
 def _run(out, jobs=1):
-    return compare(["plane"], "none,oracle", "open3d,ground_truth", out, frames=6, jobs=jobs, plugins=[PROBE], writers=[])
+    # deterministic: Open3D on one thread, so that runs in this process and in workers can be compared exactly
+    return compare(["plane"], "none,oracle", "open3d,ground_truth", out, frames=6, jobs=jobs, plugins=[PROBE], writers=[], deterministic=True)
 
 
 @pytest.fixture(scope="module")
@@ -82,14 +83,7 @@ def test_worker_processes_give_the_same_numbers(sequential, tmp_path):
         assert b[key]["status"] == "ok", b[key]["error"]
         for k in NUMBERS:
             x, y = a[key][k], b[key][k]
-            if key[1] == "open3d" and k.endswith(("_m", "_deg")):
-                # Open3D's multi-threaded reductions make its poses differ between any two runs, in one
-                # process or in workers: sub-percent on an idle machine, 14 against 18 mm of RPE on these
-                # 6 frames on a loaded 2-core one; its errors are only held to stay small in both
-                bound = 5.0 if k.endswith("_deg") else 0.2
-                assert 0 <= x < bound and 0 <= y < bound, (key, k, x, y)
-                continue
-            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-12)), (key, k, x, y)  # ground truth and masks: exact
+            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=1e-12, abs_tol=1e-12)), (key, k, x, y)
     assert not (tmp_path / "par" / ".frames").exists()  # the shared frame cache is removed
     assert len(par.rows) == 4
     # the workers read the frames from the disk cache: the intrinsics keep where they came from

@@ -61,6 +61,7 @@ def run(
     ),
     serve: bool = typer.Option(False, "--serve", help="Host the web viewer and a gRPC server from the run process and print the viewer's URL; serving ends with the run."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out (uses its config.yaml)."),
+    deterministic: bool = typer.Option(False, "--deterministic", help="The same frames and options give the same numbers (Open3D on one thread; ORB-SLAM3 still varies)."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run the pipeline on SOURCE and write the results folder (recording.rrd, trajectory.tum, metrics.json, ...).
@@ -89,6 +90,8 @@ def run(
         overrides["source_options"] = {"frames": frames}
     if seed is not None:
         overrides["synthetic"] = {"seed": seed}
+    if deterministic:
+        overrides["deterministic"] = True
     if plugin:
         overrides["plugins"] = list(plugin)
     if recording:

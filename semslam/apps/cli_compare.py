@@ -34,6 +34,7 @@ def compare_cmd(
     seed: Optional[int] = typer.Option(None, "--seed", help="Synthetic source: scene seed."),
     no_record: bool = typer.Option(False, "--no-record", help="Write no recording.rrd per run and no comparison.rrd."),
     keep_frames: bool = typer.Option(False, "--keep-frames", help="Keep the shared frame cache (OUT/.frames) used by worker processes."),
+    deterministic: bool = typer.Option(False, "--deterministic", help="Every run repeats exactly (Open3D on one thread per run; ORB-SLAM3 still varies)."),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Run every SOURCE × detector set × odometry combination on the same frames and compare them.
@@ -55,6 +56,8 @@ def compare_cmd(
     overrides: dict = {}
     if seed is not None:
         overrides["synthetic"] = {"seed": seed}
+    if deterministic:
+        overrides["deterministic"] = True
     wr = None if writers is None else [w.strip() for w in writers.split(",") if w.strip()]
     with user_errors():
         with Progress(TextColumn("[bold]compare[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=console, transient=True) as prog:
