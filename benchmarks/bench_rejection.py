@@ -146,6 +146,7 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
         sets = [d for d in det_sets if not (real and "oracle" in d.split("+"))]  # a real recording has no ground-truth mask
         labels = list(sets)
         source, extra = ([opts["folder"]], {}) if real else (["synthetic"], {"synthetic": opts})
+        extra["deterministic"] = a.deterministic
         try:
             if a.guard != "off":
                 res = compare(source, sets, odometry, folder, frames=a.frames, repeat=a.repeat, writers=[], record=False, **extra)
@@ -206,6 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding the real static backgrounds")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "semslam-bench-rejection", help="comparison folders, one per sequence")
     ap.add_argument("--guard", choices=("on", "off", "both"), default="on", help="the mask guard (semslam.guard) on, off, or both (each detector set also unguarded; default on)")
+    ap.add_argument(
+        "--deterministic",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="every run repeats exactly (Open3D on one thread; ORB-SLAM3 still varies); default on",
+    )
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
