@@ -8,7 +8,8 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
   "absolutely moving" classes (its ``moving_classes`` scoring ``moving_min_score``, without the
   pixels far from their median depth). Its *candidate* regions (``yolact``'s people under
   ``confirm_below``) stay only where ``fusion.confirm_overlap`` of them moves, while the motion
-  masks are trusted (below);
+  masks are trusted (below), from the second frame on (on the first, the motion detectors have
+  nothing to compare with, and the segmenter's verdict stands);
 * every other instance of the segmenter scoring at least ``fusion.instance_min_score`` is judged
   whole: one of a moving class (``fusion.moving_classes``) is dynamic when the trusted motion
   masks cover ``fusion.confirm_overlap`` of it, one of any other class (a chair, a box) when they
@@ -17,9 +18,14 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
   coarse mask's spill onto the wall behind); on a static one, the motion pixels are dropped
   (``fusion.instance_veto``) when they cover less than ``fusion.veto_cover`` (a tenth) of it:
   noise on a still chair goes, while the moving edges of a box the segmenter calls a box stay
-  (too little of it moves to mask it whole, too much to be noise);
+  (too little of it moves to mask it whole, too much to be noise). A static verdict covers the
+  instance's own surface only (its pixels within the depth gate) and does not overrule an
+  overlapping instance whose motion pixels stay (a box sliding in front of a wall-sized bogus
+  instance keeps its moving edges);
 * motion pixels outside every judged instance pass through while the motion masks are trusted,
-  and only within ``fusion.near_px`` of a dynamic region while they are not.
+  and only within ``fusion.near_px`` of a dynamic region while they are not; but not those within
+  ``fusion.trail_px`` of a dynamic instance that lie behind it (past its depth gate): the
+  background the mover uncovers, where a motion detector fires though nothing there moves.
 
 The motion masks are *trusted* — always by default (``fusion.motion_trust`` 0: the mask guard,
 :mod:`semslam.guard`, checks the fused mask against the camera motion) — or, with
@@ -133,8 +139,11 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     for s in segs:
         verdict |= s.mask
     trusted = _trust(motion, verdict, opts, state) >= opts.motion_trust
+    first = state is not None and not state.get("frames", 0)  # the motion detectors have no earlier frame to compare with
+    if state is not None:
+        state["frames"] = state.get("frames", 0) + 1
     dynamic = verdict.copy()
-    if trusted:  # each candidate region of a segmenter joins only where motion confirms it
+    if trusted and not first:  # each candidate region of a segmenter joins only where motion confirms it (nothing can on the first frame: the segmenter's verdict stands)
         for s in segs:
             for c in s.candidates or []:
                 dynamic &= ~c
@@ -147,6 +156,8 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     moving = {c.lower() for c in opts.moving_classes}
     covered = np.zeros(shape, bool)  # every judged instance's pixels
     still = np.zeros(shape, bool)  # the pixels of the instances judged static
+    kept = np.zeros(shape, bool)  # the pixels of the instances whose motion pixels stay (partly moving)
+    trail = np.zeros(shape, bool)  # beside a dynamic instance, behind it: the background it uncovers
     for inst in instances:
         if inst.source not in have or inst.score < opts.instance_min_score:
             continue
@@ -158,6 +169,7 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
         mover = inst.class_name.lower() in moving
         if mover and 2 * int((verdict[box] & m).sum()) >= int(m.sum()):
             still[box] |= m & ~verdict[box]  # its pixels the segmenter left out (far from its depth) are no motion
+            _behind(trail, inst.mask, depth, opts)
             continue  # a mover the segmenter rejects itself: its verdict stands
         region = depth_gate(None if depth is None else depth[box], m, opts.depth_gate_m, opts.depth_gate_rel)
         area = int(region.sum())
@@ -167,16 +179,42 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
         moved = int((motion[box] & region).sum()) if trusted else 0
         if trusted and moved >= need * area:
             dynamic[box] |= region
+            _behind(trail, inst.mask, depth, opts)
         elif moved < opts.veto_cover * area:  # still, or only noisy motion on it: no evidence that a chair moves
-            still[box] |= m
-        # else: too little of it moves to move it whole, too much to call noise: its motion pixels stay
-    outside = motion & ~covered
+            still[box] |= region  # on its own surface: motion in front of it or behind (off its depth) was not judged
+        else:  # too little of it moves to move it whole, too much to call noise: its motion pixels stay
+            kept[box] |= region
+    still &= ~kept  # where instances overlap (a box in front of a bogus wall-sized one) the partly moving one decides
+    outside = motion & ~covered & ~trail
     if not trusted:
         outside &= _grow(dynamic, opts.near_px)
     fused = dynamic | outside
     # motion on the judged instances: kept on the dynamic ones (their depth-gated rims), dropped on the static ones
     fused |= motion & covered & ~still if opts.instance_veto else motion & covered
     return fused
+
+
+def _behind(trail: np.ndarray, m: np.ndarray, depth: np.ndarray | None, opts) -> None:
+    """Add to ``trail`` the pixels within ``opts.trail_px`` of instance ``m``, outside it, that lie
+    behind it (farther than its depth gate from its median depth): the background a mover
+    uncovers or is about to cover, where a motion detector fires but nothing moves."""
+    px = opts.trail_px
+    if px <= 0 or depth is None or depth.shape != m.shape:
+        return
+    box = _bbox(m)
+    if box is None:
+        return
+    ys, xs = box
+    y0, y1 = max(0, ys.start - px), min(m.shape[0], ys.stop + px)
+    x0, x1 = max(0, xs.start - px), min(m.shape[1], xs.stop + px)
+    sub, d = m[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+    z = d[sub]
+    z = z[np.isfinite(z) & (z > 0)]
+    if len(z) < 20:
+        return
+    med = float(np.median(z))
+    far = np.isfinite(d) & (d > med + max(opts.depth_gate_m, opts.depth_gate_rel * med))
+    trail[y0:y1, x0:x1] |= _grow(sub, px) & ~sub & far
 
 
 #: the weight of a frame's share in the smoothed trust (an exponential moving average)

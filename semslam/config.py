@@ -131,6 +131,7 @@ class FusionOptions(_Model):
     near_px: int = Field(3, ge=0)  # untrusted motion outside instances is kept only this close to a dynamic instance
     depth_gate_m: float = Field(0.5, ge=0.0)  # a dynamic instance's pixels farther than this from its median depth are left out (0: off) ...
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
+    trail_px: int = Field(20, ge=0)  # motion this close (px) outside a dynamic instance and behind it (past its depth gate) is dropped: the background it uncovers (0: off)
 
 
 class GuardOptions(_Model):

@@ -66,6 +66,61 @@ def test_a_box_the_segmenter_calls_static_keeps_the_motion_on_it():
     assert not run(edges, [inst("box", crate)], veto_cover=0.3).any()  # under the option's share: dropped
 
 
+def test_a_static_verdict_does_not_overrule_an_overlapping_instance_that_keeps_its_motion():
+    # a box sliding in front of a wall that the segmenter also calls one wall-sized object ("tv"):
+    # the box's moving edges are too few pixels of the huge instance to count, but its own box keeps them
+    wall = box(0, 60, 0, 80)  # 4800 px
+    crate = box(15, 45, 20, 60)  # 1200 px
+    edges = box(15, 45, 20, 25) | box(15, 45, 55, 60)  # 300 px: 25 % of the box, 6 % of the wall
+    assert not run(edges, [inst("tv", wall)]).any()  # the wall alone: noise on a still object, dropped
+    assert np.array_equal(run(edges, [inst("tv", wall), inst("box", crate)]), edges)
+    assert np.array_equal(run(edges, [inst("box", crate), inst("tv", wall)]), edges)  # in either order
+
+
+def test_a_static_instance_vetoes_motion_on_its_own_surface_only():
+    depth = np.full(SHAPE, 4.0, np.float32)  # a cabinet 4 m away fills the mask ...
+    cabinet = box(10, 50, 10, 70)  # 2400 px
+    mover = box(20, 30, 30, 40)  # 100 px (4 %) moving 1.5 m in front of it, the segmenter missed it
+    depth[mover] = 2.5
+    assert not run(mover, [inst("cabinet", cabinet)]).any()  # without depth: noise on the cabinet
+    assert np.array_equal(run(mover, [inst("cabinet", cabinet)], depth=depth), mover)  # off its surface: not judged, kept
+    speck = box(40, 43, 50, 53)  # on the cabinet's surface: still dropped
+    assert np.array_equal(run(mover | speck, [inst("cabinet", cabinet)], depth=depth), mover)
+
+
+def test_the_background_a_mover_uncovers_is_no_motion():
+    # a person 1.5 m away in front of a wall 4 m away; the motion detector also fires on the wall
+    # beside the person (where they just were) and on a second mover far from them
+    depth = np.full(SHAPE, 4.0, np.float32)
+    person = box(10, 50, 30, 40)
+    depth[person] = 1.5
+    trail = box(10, 50, 40, 46)  # right behind the person, on the wall
+    other = box(5, 15, 65, 75)  # far from the person: another mover the segmenter does not know
+    depth[other] = 3.0
+    ahead = box(10, 50, 26, 30)  # the person's own front edge the segmenter missed (their depth)
+    depth[ahead] = 1.5
+    motion = person | trail | other | ahead
+    out = run(motion, [inst("person", person)], depth=depth)
+    assert np.array_equal(out, person | other | ahead)
+    assert np.array_equal(run(motion, [inst("person", person)], depth=depth, trail_px=0), motion)  # off
+    assert np.array_equal(run(motion, [inst("person", person)], depth=depth, trail_px=3), person | other | ahead | box(10, 50, 43, 46))
+    assert np.array_equal(run(motion, [inst("person", person)]), motion)  # without depth nothing is known to lie behind
+
+
+def test_on_the_first_frame_an_unsure_person_stands_on_the_segmenters_word():
+    person = box(5, 45, 10, 25)
+    unsure = inst("person", person, 0.45)  # over moving_min_score, under confirm_below: a candidate
+    verdict = person.copy()
+    empty = np.zeros(SHAPE, bool)
+    masks = [DynamicMask("lk_vibe", empty), DynamicMask("yolact", verdict, candidates=[person])]
+    state: dict = {}
+    opts = FusionOptions()
+    first = fuse_instances(masks, [unsure], SHAPE, opts, None, {"yolact"}, state)
+    assert np.array_equal(first, person)  # nothing can confirm motion yet: the segmenter's verdict stands
+    later = fuse_instances(masks, [unsure], SHAPE, opts, None, {"yolact"}, state)
+    assert not later.any()  # from the second frame on, unconfirmed by motion: left out
+
+
 def test_chair_without_motion_is_not_masked_and_its_noise_is_dropped():
     chair = box(20, 50, 40, 70)
     assert not run(np.zeros(SHAPE, bool), [inst("chair", chair)]).any()
