@@ -4,8 +4,9 @@ Builds, per catalogue kind (:mod:`semslam.sim.catalogue`), one sequence per back
 chosen set — a synthetic room and the kind's movers composited over each real static background —
 and runs every ``--detectors`` set × ``--odometry`` backend on it through
 :func:`semslam.apps.compare.compare` (recording off, no map writer). It prints one table per set:
-per kind, sequence and detector set the mask F1 (median over the backends and runs) and each
-backend's ATE RMSE (median of ``--repeat`` runs); ``none`` (no rejection) and ``oracle`` (the
+per kind, sequence and detector set the mask F1 (the mean of the frames' F1; median over the
+backends and runs), the pooled F1 (over every pixel of the sequence: a frame without a mover
+counts by its false positives alone, where its own F1 is 1 or 0) and each backend's ATE RMSE (median of ``--repeat`` runs); ``none`` (no rejection) and ``oracle`` (the
 ground-truth mask) are rows of every group. The ``flags`` column names every backend where a
 detector set's ATE is worse than ``1.1 × none + 1 mm``, and ``orbslam3`` where it is worse than
 ``1.5 × oracle``.
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import logging
 import os
 import statistics
@@ -150,23 +152,25 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
         try:
             if a.guard != "off":
                 res = compare(source, sets, odometry, folder, frames=a.frames, repeat=a.repeat, writers=[], record=False, **extra)
-                runs_of.update({d: [r for r in res.rows if r["detectors"] == d] for d in sets})
+                runs_of.update({d: [_located(r, res.out_dir) for r in res.rows if r["detectors"] == d] for d in sets})
             if a.guard != "on":  # the same detector sets with the mask guard off (none and oracle: the guard never acts on them)
                 plain = [d for d in sets if d not in ("none", "oracle")] if a.guard == "both" else sets
                 if plain:
                     res = compare(source, plain, odometry, folder / "unguarded", frames=a.frames, repeat=a.repeat, writers=[], record=False, guard={"enabled": False}, **extra)
                     suffix = UNGUARDED if a.guard == "both" else ""
-                    runs_of.update({d + suffix: [r for r in res.rows if r["detectors"] == d] for d in plain})
+                    runs_of.update({d + suffix: [_located(r, res.out_dir) for r in res.rows if r["detectors"] == d] for d in plain})
                     if a.guard == "both":
                         labels += [d + UNGUARDED for d in plain]
         except SemslamError as e:
-            rows.append([name, label, "–", "–", *(f"error: {e}" for _ in odometry), ""])
+            rows.append([name, label, "–", "–", "–", *(f"error: {e}" for _ in odometry), ""])
             continue
         ate: dict[tuple[str, str], float | None] = {}
         f1: dict[str, float | None] = {}
+        pooled: dict[str, float | None] = {}
         for d in labels:
             runs = runs_of[d]
             f1[d] = _median([r["mask_f1"] for r in runs if r["status"] == "ok" and isinstance(r.get("mask_f1"), (int, float))])
+            pooled[d] = _median([v for v in (_pooled_f1(r) for r in runs if r["status"] == "ok") if v is not None])
             for o in odometry:
                 ate[d, o] = _median([r["ate_rmse_m"] for r in runs if r["odometry"] == o and r["status"] == "ok"])
         none = {o: ate.get(("none", o)) for o in odometry}
@@ -179,9 +183,25 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
                 flagged += len({f.split()[0] for f in fl})
             bad = {f.split()[0] for f in fl}
             ate_cells = [("failed" if v is None else f"{v:.4f}") + (" !" if o in bad else "") for o, v in mine.items()]
-            rows.append([name, label, d, "–" if f1[d] is None or d == "none" else f"{f1[d]:.3f}", *ate_cells, "; ".join(fl)])
+            scores = ["–" if v is None or d == "none" else f"{v:.3f}" for v in (f1[d], pooled[d])]
+            rows.append([name, label, d, *scores, *ate_cells, "; ".join(fl)])
         print(f"#   {time.perf_counter() - t:.0f} s, results in {res.out_dir}", file=sys.stderr, flush=True)
     return rows, flagged, cells
+
+
+def _located(row: dict, out_dir: Path) -> dict:
+    """A comparison row with the path of its run's results folder (``_dir``)."""
+    return {**row, "_dir": out_dir / row["results"]}
+
+
+def _pooled_f1(row: dict) -> float | None:
+    """The run's mask F1 over every pixel of the sequence (``metrics.json``'s
+    ``mask_pixel_scores``), where ``mask F1`` is the mean of the frames' F1."""
+    path = row["_dir"] / "metrics.json"
+    if not path.is_file():
+        return None
+    v = json.loads(path.read_text()).get("mask_pixel_scores", {}).get("f1")
+    return float(v) if isinstance(v, (int, float)) else None
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -228,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown kind(s): {', '.join(unknown)}; the catalogue has {', '.join(KINDS)}", file=sys.stderr)
         return 2
     names = {"both": ("tuning", "evaluation"), "all": ("tuning", "evaluation", "real")}.get(a.set, (a.set,))
-    header = ["kind", "sequence", "detectors", "mask F1", *(f"{o} ATE m" for o in odometry), "flags"]
+    header = ["kind", "sequence", "detectors", "mask F1", "pooled F1", *(f"{o} ATE m" for o in odometry), "flags"]
     for name in names:
         bset = SETS[name]
         if a.backgrounds:

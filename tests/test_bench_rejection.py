@@ -43,11 +43,28 @@ def test_the_table_has_the_kind_none_oracle_and_the_flags_column(tmp_path):
     assert "## evaluation set" in p.stdout
     table = [ln for ln in p.stdout.splitlines() if ln.startswith("|")]
     head = [c.strip() for c in table[0].strip("|").split("|")]
-    assert head == ["kind", "sequence", "detectors", "mask F1", "open3d ATE m", "flags"]
+    assert head == ["kind", "sequence", "detectors", "mask F1", "pooled F1", "open3d ATE m", "flags"]
     rows = [[c.strip() for c in r.strip("|").split("|")] for r in table[2:]]
     assert [r[2] for r in rows] == ["none", "oracle"]
     assert all(r[0] == "*person_pause" and r[1].startswith("7scenes_400-499/") for r in rows)
-    assert rows[1][3] == "1.000"  # the oracle's mask is the ground truth
-    assert all(float(r[4].rstrip(" !")) < 0.5 for r in rows)
+    assert rows[1][3] == rows[1][4] == "1.000"  # the oracle's mask is the ground truth, by frame and pooled
+    assert rows[0][3] == rows[0][4] == "–"
+    assert all(float(r[5].rstrip(" !")) < 0.5 for r in rows)
     assert "cells flagged" in p.stdout
     assert (tmp_path / "evaluation" / "person_pause").is_dir()
+
+
+def test_the_pooled_f1_is_read_from_each_runs_metrics(tmp_path):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        import bench_rejection as b
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    import json
+
+    run = tmp_path / "seq" / "lk_vibe__open3d"
+    run.mkdir(parents=True)
+    (run / "metrics.json").write_text(json.dumps({"mask_f1": 0.31, "mask_pixel_scores": {"f1": 0.74, "precision": 0.7, "recall": 0.78}}))
+    row = b._located({"results": "seq/lk_vibe__open3d", "status": "ok"}, tmp_path)
+    assert b._pooled_f1(row) == 0.74
+    assert b._pooled_f1(b._located({"results": "seq/missing", "status": "ok"}, tmp_path)) is None
