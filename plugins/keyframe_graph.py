@@ -56,11 +56,11 @@ class KeyframeGraphConfig(ComponentOptions):
     depth_max: float = Field(4.0, gt=0)  # metres; farther depth is ignored
     iterations: tuple[int, ...] = (10, 5, 3)  # Gauss-Newton iterations per pyramid level
     min_static_fraction: float = Field(0.05, ge=0, le=1)  # below this share of static valid pixels, coast on the motion model
-    min_fitness: float = Field(0.3, ge=0, le=1)  # a tracking result with a lower inlier fraction is a failure
+    min_fitness: float = Field(0.3, ge=0, le=1)  # a tracking result matching a lower share of the frame's usable pixels (static, depth in range) is a failure
     # keyframes
     keyframe_translation: float = Field(0.10, gt=0)  # new keyframe after this much motion from the keyframe (m)
     keyframe_rotation_deg: float = Field(8.0, gt=0)  # ... or this much rotation
-    keyframe_min_overlap: float = Field(0.4, ge=0, le=1)  # ... or when the inlier fraction against it drops below this
+    keyframe_min_overlap: float = Field(0.4, ge=0, le=1)  # ... or when its overlap with it (the share of usable pixels matched) drops below this
     local_edges: int = Field(2, ge=0)  # also link a new keyframe to this many keyframes before the previous one
     info_distance: float = Field(0.07, gt=0)  # metres; correspondence distance for the edges' information matrices
     # loop closure
@@ -71,7 +71,7 @@ class KeyframeGraphConfig(ComponentOptions):
     loop_candidates: int = Field(2, ge=1)  # verify at most this many best appearance matches per keyframe
     loop_min_matches: int = Field(25, ge=6)  # ratio-test ORB matches for a candidate
     loop_min_inliers: int = Field(20, ge=6)  # RANSAC PnP inliers to accept a loop
-    loop_min_fitness: float = Field(0.3, ge=0, le=1)  # RGB-D odometry inlier fraction of the refined loop edge
+    loop_min_fitness: float = Field(0.3, ge=0, le=1)  # overlap (share of usable pixels matched) of the refined loop edge
     loop_max_disagreement_m: float = Field(0.10, gt=0)  # PnP and refined loop poses must agree within this (m)
     loop_max_correction_m: float = Field(1.0, gt=0)  # reject a loop that moves the keyframe more than this from its tracked pose
     # optimisation
@@ -135,16 +135,25 @@ class KeyframeGraph:
         return rgbd, float(np.count_nonzero(depth)) / depth.size
 
     def _odometry(self, src, dst, guess: np.ndarray) -> tuple[bool, np.ndarray, float]:
-        """T_dst_src by RGB-D odometry from ``guess``; (ok, T, fitness)."""
+        """T_dst_src by RGB-D odometry from ``guess``; (ok, T, overlap).
+
+        The overlap is Open3D's fitness (inlier correspondences over *all* pixels) divided by the
+        share of ``src``'s pixels that have usable depth (static, in range): a mask or a far
+        wall beyond ``depth_max`` leaves fewer pixels to match, not a worse match. Thresholds
+        on the raw fitness failed every frame of a sequence whose mover was masked (30 % of the
+        pixels left: fitness 0.27 under 0.3) while the unmasked run passed at 0.31.
+        """
         try:
             res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(src, dst, self._K, o3d.core.Tensor(guess), 1.0, self.cfg.depth_max, self._criteria, self._method)
         except RuntimeError as e:  # too few correspondences
             log.debug("keyframe_graph: odometry failed: %s", e)
             return False, guess, 0.0
         T = res.transformation.numpy()
-        fitness = float(res.fitness)
-        ok = bool(np.all(np.isfinite(T)) and fitness >= self.cfg.min_fitness)
-        return ok, (T if ok else guess), fitness
+        depth = src.depth.as_tensor().numpy()
+        usable = np.count_nonzero(depth) / depth.size
+        overlap = min(1.0, float(res.fitness) / usable) if usable > 0 else 0.0
+        ok = bool(np.all(np.isfinite(T)) and overlap >= self.cfg.min_fitness)
+        return ok, (T if ok else guess), overlap
 
     def _information(self, src, dst, T_dst_src: np.ndarray) -> np.ndarray:
         try:

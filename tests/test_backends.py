@@ -157,15 +157,15 @@ def loop_frames():
     from semslam.sim import SyntheticSequence
 
     seq = SyntheticSequence(SyntheticOptions(seed=2, frames=90, width=160, height=120, people=1, loop=True))
-    # depth noise of a structured-light sensor (sigma 3 mm at 1 m, growing with the square of the
-    # depth): exact depth leaves the odometry so little drift (7-12 mm over the loop, varying from
-    # run to run with Open3D's threading) that closing the loop cannot be told from chance
+    # depth noise of a structured-light sensor (sigma 5 mm at 1 m, growing with the square of the
+    # depth): exact depth leaves the odometry so little drift (7 mm over the loop) that closing
+    # the loop cannot be told from chance
     rng = np.random.default_rng(0)
     frames = []
     for i in range(90):
         f = seq.frame(i)
         d = f.depth
-        f.depth = np.where(d > 0, d + 0.003 * d * d * rng.standard_normal(d.shape), 0).astype(d.dtype)
+        f.depth = np.where(d > 0, d + 0.005 * d * d * rng.standard_normal(d.shape), 0).astype(d.dtype)
         frames.append(f)
     return CachedSource(frames, seq.intrinsics, seq.description)  # rendered once, shared by the runs
 
@@ -186,7 +186,7 @@ def test_loop_closure_reduces_end_point_error(tmp_path, loop_frames):
     assert kg["loop_closures"] >= 1 and kg["optimisations"] >= 1
     assert without.metrics["keyframe_graph"]["loop_closures"] == 0
     a, b = _end_point_error(with_loop.out_dir, loop_frames), _end_point_error(without.out_dir, loop_frames)
-    assert a < 0.7 * b, (a, b)  # 6.7 against 26.6 mm (one thread; 6-8 against 18-26 mm over multi-threaded runs)
+    assert a < 0.7 * b, (a, b)  # 10.3 against 39.7 mm
     # the loop pairs frames far apart in time
     assert all(abs(i - j) >= 30 for i, j in kg["loop_pairs_frames"])
     m = json.loads((with_loop.out_dir / "metrics.json").read_text())
@@ -208,3 +208,16 @@ def test_deterministic_runs_repeat_exactly_and_leave_open3d_as_they_found_it(tmp
         poses.append(read_trajectory(s.out_dir / "trajectory.tum")[1])
         assert o3d.utility.get_max_threads() == before  # the limit lasts for the run only
     assert all(np.array_equal(poses[0], p) for p in poses[1:])
+
+
+def test_keyframe_graph_tracks_a_frame_whose_mover_is_masked(tmp_path):
+    # a box sliding across a synthetic room whose far half lies beyond depth_max: with the box
+    # masked, under a third of the pixels keep usable depth; the overlap counts the share of those
+    # that match, not of all pixels (on which every frame failed: Open3D fitness 0.27 under 0.3)
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=5, frames=20, movers=["box_slide"]))
+    frames = CachedSource([seq.frame(i) for i in range(20)], seq.intrinsics, seq.description)
+    s = _run(tmp_path, "kg", source="synthetic", detectors=["oracle"], odometry="keyframe_graph", source_obj=frames, deterministic=True)
+    assert s.metrics["tracking_failures"] == 0, s.metrics["tracking_failures"]
+    assert s.metrics["ate_rmse_m"] < 0.02, s.metrics["ate_rmse_m"]
