@@ -6,8 +6,9 @@ and runs every ``--detectors`` set × ``--odometry`` backend on it through
 :func:`semslam.apps.compare.compare` (recording off, no map writer). It prints one table per set:
 per kind, sequence and detector set the mask F1 (the mean of the frames' F1; median over the
 backends and runs), the pooled F1 (over every pixel of the sequence: a frame without a mover
-counts by its false positives alone, where its own F1 is 1 or 0) and each backend's ATE RMSE (median of ``--repeat`` runs); ``none`` (no rejection) and ``oracle`` (the
-ground-truth mask) are rows of every group. The ``flags`` column names every backend where a
+counts by its false positives alone, where its own F1 is 1 or 0) and each backend's ATE RMSE
+(median of ``--repeat`` runs); ``none`` (no rejection) and ``oracle`` (the ground-truth mask)
+are rows of every group. The ``flags`` column names every backend where a
 detector set's ATE is worse than ``1.1 × none + 1 mm``, and ``orbslam3`` where it is worse than
 ``1.5 × oracle``.
 

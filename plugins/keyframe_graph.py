@@ -92,6 +92,7 @@ class Keyframe:
     descriptors: np.ndarray | None  # (N, 32) uint8
     points: np.ndarray  # (N, 3) camera-frame points of the keypoints (NaN where no depth)
     tracked_pose: np.ndarray = field(default=None)  # pose before any optimisation
+    usable: float = 1.0  # share of its tracking-scale pixels with usable depth (static, in range)
 
 
 class KeyframeGraph:
@@ -134,14 +135,14 @@ class KeyframeGraph:
         )
         return rgbd, float(np.count_nonzero(depth)) / depth.size
 
-    def _odometry(self, src, dst, guess: np.ndarray) -> tuple[bool, np.ndarray, float]:
+    def _odometry(self, src, dst, guess: np.ndarray, usable: float) -> tuple[bool, np.ndarray, float]:
         """T_dst_src by RGB-D odometry from ``guess``; (ok, T, overlap).
 
-        The overlap is Open3D's fitness (inlier correspondences over *all* pixels) divided by the
-        share of ``src``'s pixels that have usable depth (static, in range): a mask or a far
-        wall beyond ``depth_max`` leaves fewer pixels to match, not a worse match. Thresholds
-        on the raw fitness failed every frame of a sequence whose mover was masked (30 % of the
-        pixels left: fitness 0.27 under 0.3) while the unmasked run passed at 0.31.
+        The overlap is Open3D's fitness (inlier correspondences over *all* pixels) divided by
+        ``usable``, the share of ``src``'s pixels with usable depth (static, in range): a mask
+        or a far wall beyond ``depth_max`` leaves fewer pixels to match, not a worse match.
+        Thresholds on the raw fitness failed every frame of a sequence whose mover was masked
+        (30 % of the pixels left: fitness 0.27 under 0.3) while the unmasked run passed at 0.31.
         """
         try:
             res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(src, dst, self._K, o3d.core.Tensor(guess), 1.0, self.cfg.depth_max, self._criteria, self._method)
@@ -149,8 +150,6 @@ class KeyframeGraph:
             log.debug("keyframe_graph: odometry failed: %s", e)
             return False, guess, 0.0
         T = res.transformation.numpy()
-        depth = src.depth.as_tensor().numpy()
-        usable = np.count_nonzero(depth) / depth.size
         overlap = min(1.0, float(res.fitness) / usable) if usable > 0 else 0.0
         ok = bool(np.all(np.isfinite(T)) and overlap >= self.cfg.min_fitness)
         return ok, (T if ok else guess), overlap
@@ -182,9 +181,9 @@ class KeyframeGraph:
 
     # -- graph --------------------------------------------------------------------------------
 
-    def _add_keyframe(self, frame, static_mask, rgbd, pose, T_prev_new, ctx) -> Keyframe:
+    def _add_keyframe(self, frame, static_mask, rgbd, usable, pose, T_prev_new, ctx) -> Keyframe:
         uv, desc, pts = self._features(frame, static_mask)
-        kf = Keyframe(len(self.keyframes), frame.index, frame.timestamp, pose.copy(), rgbd, uv, desc, pts, tracked_pose=pose.copy())
+        kf = Keyframe(len(self.keyframes), frame.index, frame.timestamp, pose.copy(), rgbd, uv, desc, pts, tracked_pose=pose.copy(), usable=usable)
         reg = o3d.pipelines.registration
         self.graph.nodes.append(reg.PoseGraphNode(pose.copy()))
         if self.keyframes:
@@ -192,7 +191,7 @@ class KeyframeGraph:
             self._add_edge(kf, prev, T_prev_new, self._information(rgbd, prev.rgbd, T_prev_new), loop=False)
             for old in self.keyframes[-1 - self.cfg.local_edges : -1]:
                 guess = np.linalg.inv(old.pose) @ pose
-                ok, T, _ = self._odometry(rgbd, old.rgbd, guess)
+                ok, T, _ = self._odometry(rgbd, old.rgbd, guess, usable)
                 if ok and np.linalg.norm(T[:3, 3] - guess[:3, 3]) < self.cfg.loop_max_disagreement_m:
                     self._add_edge(kf, old, T, self._information(rgbd, old.rgbd, T), loop=False)
         self.keyframes.append(kf)
@@ -261,7 +260,7 @@ class KeyframeGraph:
         T_kf_cand[:3, :3] = cv2.Rodrigues(rvec)[0]
         T_kf_cand[:3, 3] = tvec.ravel()
         T_pnp = np.linalg.inv(T_kf_cand)  # T_cand_kf: kf camera -> cand camera
-        ok, T, fitness = self._odometry(kf.rgbd, cand.rgbd, T_pnp)
+        ok, T, fitness = self._odometry(kf.rgbd, cand.rgbd, T_pnp, kf.usable)
         if not ok or fitness < c.loop_min_fitness or np.linalg.norm(T[:3, 3] - T_pnp[:3, 3]) > c.loop_max_disagreement_m:
             return None
         # the loop must be a plausible correction of the tracked estimate
@@ -303,7 +302,7 @@ class KeyframeGraph:
         rgbd, valid = self._rgbd(frame, static_mask)
         if not self.keyframes:
             pose = frame.gt_pose.copy() if frame.gt_pose is not None else np.eye(4)
-            kf = self._add_keyframe(frame, static_mask, rgbd, pose, None, ctx)
+            kf = self._add_keyframe(frame, static_mask, rgbd, valid, pose, None, ctx)
             self.frames.append((kf.id, np.eye(4)))
             self._last_pose = pose
             return PoseEstimate(frame.timestamp, pose, self.name, True, {"keyframe": True, "keyframe_id": kf.id})
@@ -311,7 +310,7 @@ class KeyframeGraph:
         guess = np.linalg.inv(ref.pose) @ self._last_pose @ self._velocity
         ok, T_ref_cur, fitness = False, guess, 0.0
         if valid >= c.min_static_fraction:
-            ok, T_ref_cur, fitness = self._odometry(rgbd, ref.rgbd, guess)
+            ok, T_ref_cur, fitness = self._odometry(rgbd, ref.rgbd, guess, valid)
         if not ok:
             log.warning("keyframe_graph: tracking failed at frame %s (static valid %.1f%%, fitness %.2f); using the motion model", frame.stamp_name, 100 * valid, fitness)
         pose = ref.pose @ T_ref_cur
@@ -320,7 +319,7 @@ class KeyframeGraph:
         self._velocity = np.linalg.inv(self._last_pose) @ pose  # before any optimisation moves the poses
         if new_kf:
             n_loops = len(self.loops)
-            kf = self._add_keyframe(frame, static_mask, rgbd, pose, T_ref_cur, ctx)
+            kf = self._add_keyframe(frame, static_mask, rgbd, valid, pose, T_ref_cur, ctx)
             pose = kf.pose.copy()  # optimised, when a loop closed
             self.frames.append((kf.id, np.eye(4)))
             info.update(keyframe_id=kf.id, loop_closed=len(self.loops) > n_loops)
