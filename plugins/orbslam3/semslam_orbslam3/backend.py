@@ -102,7 +102,12 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 class OrbSlam3Odometry:
-    """ORB-SLAM3 RGB-D (tracking, local mapping, loop closing) on the static pixels; final trajectory bundle-adjusted."""
+    """ORB-SLAM3 RGB-D (tracking, local mapping, loop closing) on the static pixels; final trajectory bundle-adjusted.
+
+    Not deterministic, ``deterministic: true`` included: its local-mapping and loop-closing
+    threads interleave differently on every run (one 40-frame synthetic sequence with ground-truth
+    masks: ATE 0.11 m in one run, 0.45 in another); compare it with ``--repeat``.
+    """
 
     name = "orbslam3"
     Config = OrbSlam3Config
