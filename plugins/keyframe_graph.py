@@ -9,8 +9,8 @@ in a ROS stack), on static pixels only:
    zeroed so movers take no part.
 2. **Keyframes.** A frame becomes a keyframe when it moved more than
    ``keyframe_translation`` / ``keyframe_rotation_deg`` from the keyframe, or
-   its overlap with it (the odometry's inlier fraction) fell below
-   ``keyframe_min_overlap``. It becomes a pose-graph node, linked to the
+   its overlap with it (the share of the frame's usable pixels, static and in
+   range, that the odometry matched) fell below ``keyframe_min_overlap``. It becomes a pose-graph node, linked to the
    previous keyframe (and to up to ``local_edges`` older ones) by odometry
    edges whose information matrix comes from the depth correspondences.
 3. **Loop closure.** Each keyframe keeps ORB features of its static pixels.
