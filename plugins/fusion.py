@@ -104,18 +104,28 @@ def _grow(m: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(m.view(np.uint8), np.ones((k, k), np.uint8)).view(bool)
 
 
+def _surface(zm: np.ndarray, abs_m: float, rel: float) -> tuple[float, float] | None:
+    """The median of an instance's depth readings ``zm`` and its gate ``max(abs_m, rel *
+    median)``; None when fewer than 20 pixels have a reading."""
+    z = zm[np.isfinite(zm) & (zm > 0)]
+    if len(z) < 20:
+        return None
+    med = float(np.median(z))
+    return med, max(abs_m, rel * med)
+
+
 def depth_gate(depth: np.ndarray | None, m: np.ndarray, abs_m: float, rel: float) -> np.ndarray:
     """``m`` without its pixels farther than ``max(abs_m, rel * median)`` from its median depth
     (pixels without depth are kept; ``m`` itself when it has fewer than 20 readings)."""
     if depth is None or depth.shape != m.shape or (abs_m <= 0 and rel <= 0):
         return m
     zm = depth[m]
-    z = zm[np.isfinite(zm) & (zm > 0)]
-    if len(z) < 20:
+    surface = _surface(zm, abs_m, rel)
+    if surface is None:
         return m
-    med = float(np.median(z))
+    med, tol = surface
     out = m.copy()
-    out[m] = ~(zm > 0) | (np.abs(zm - med) <= max(abs_m, rel * med))  # no reading (0, NaN) kept; +inf is far
+    out[m] = ~(zm > 0) | (np.abs(zm - med) <= tol)  # no reading (0, NaN) kept; +inf is far
     return out
 
 
@@ -208,12 +218,11 @@ def _behind(trail: np.ndarray, m: np.ndarray, depth: np.ndarray | None, opts) ->
     y0, y1 = max(0, ys.start - px), min(m.shape[0], ys.stop + px)
     x0, x1 = max(0, xs.start - px), min(m.shape[1], xs.stop + px)
     sub, d = m[y0:y1, x0:x1], depth[y0:y1, x0:x1]
-    z = d[sub]
-    z = z[np.isfinite(z) & (z > 0)]
-    if len(z) < 20:
+    surface = _surface(d[sub], opts.depth_gate_m, opts.depth_gate_rel)
+    if surface is None:
         return
-    med = float(np.median(z))
-    far = np.isfinite(d) & (d > med + max(opts.depth_gate_m, opts.depth_gate_rel * med))
+    med, tol = surface
+    far = np.isfinite(d) & (d > med + tol)
     trail[y0:y1, x0:x1] |= _grow(sub, px) & ~sub & far
 
 
