@@ -14,12 +14,18 @@ SCRIPT = REPO / "benchmarks" / "bench_rejection.py"
 DATA = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
-def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
+def _bench():
+    """The benchmark script as a module."""
     sys.path.insert(0, str(REPO / "benchmarks"))
     try:
-        import bench_rejection as b
+        import bench_rejection
     finally:
         sys.path.remove(str(REPO / "benchmarks"))
+    return bench_rejection
+
+
+def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
+    b = _bench()
     from semslam.sim.catalogue import KINDS
 
     tune, ev = b.SETS["tuning"], b.SETS["evaluation"]
@@ -55,12 +61,9 @@ def test_the_table_has_the_kind_none_oracle_and_the_flags_column(tmp_path):
 
 
 def test_the_pooled_f1_is_read_from_each_runs_metrics(tmp_path):
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        import bench_rejection as b
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
     import json
+
+    b = _bench()
 
     run = tmp_path / "seq" / "lk_vibe__open3d"
     run.mkdir(parents=True)
