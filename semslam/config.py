@@ -108,6 +108,7 @@ class SyntheticOptions(_Model):
     fps: float = Field(30.0, gt=0)
     people: int = Field(2, ge=0)  # people-like movers
     furniture: int = Field(6, ge=0)  # static furniture pieces
+    office_chairs: int = Field(0, ge=0)  # swivel office chairs placed after the furniture (class chair; hard negatives for a person detector)
     loop: bool = False  # camera trajectory returns to its start (loop closure tests)
     background: str | None = None  # a real static TUM-layout folder to composite movers into
     mover_distance: tuple[float, float] | None = None  # compositing: walk this far (m) ahead of the first view; default from the view

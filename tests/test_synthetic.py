@@ -291,6 +291,24 @@ def test_a_plant_with_a_tall_pot_and_a_short_stem_builds():
     assert s.frame(0).rgb.shape == (H, W, 3)
 
 
+def test_office_chairs_stand_in_the_room_as_chairs_and_leave_the_default_room_alone():
+    """``office_chairs`` adds swivel chairs (class chair) after the furniture; without it the room is unchanged."""
+    base = SyntheticSequence(SyntheticOptions(seed=5, frames=2, width=W, height=H, people=1, furniture=2))
+    again = SyntheticSequence(SyntheticOptions(seed=5, frames=2, width=W, height=H, people=1, furniture=2, office_chairs=0))
+    assert np.array_equal(base.frame(1).rgb, again.frame(1).rgb)
+    s = SyntheticSequence(SyntheticOptions(seed=5, frames=30, width=W, height=H, people=1, furniture=2, office_chairs=4))
+    chairs = [o for o in s.objects if o.class_name == "chair"][-4:]
+    assert len(s.objects) >= 5 and len(chairs) == 4 and all(o.class_id == class_id("chair") for o in chairs)
+    for o in chairs:  # a swivel chair: 0.8-1.5 m tall, its base about 0.55-0.75 m across
+        assert 0.75 < o.extent[2] < 1.6 and 0.45 < max(o.extent[:2]) < 0.9
+    seen = set()
+    for i in range(0, 30, 5):
+        f = s.frame(i)
+        seen |= {int(k) for k in np.unique(f.gt_instances[f.gt_labels == class_id("chair")])}
+    assert seen & {o.instance_id for o in chairs}, "no office chair in view"
+    assert s.objects[0].class_name == base.objects[0].class_name  # the furniture before them is the same
+
+
 # -- the catalogue of mover kinds ---------------------------------------------------------------
 
 from semslam.errors import ConfigError  # noqa: E402

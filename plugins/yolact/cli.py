@@ -72,6 +72,8 @@ def render(
     near_share: float = typer.Option(0.4, "--near-share", min=0.0, max=1.0, help="real backgrounds: the share of scenes whose movers walk near the camera (cut by the border)"),
     recolour: float = typer.Option(0.0, "--recolour", min=0.0, max=1.0, help="per mover and frame: probability of a colour change (whole, upper or lower part)"),
     photo_texture: float = typer.Option(0.0, "--photo-texture", min=0.0, max=1.0, help="per mover and frame: probability of a texture from a real photo crop (needs --background)"),
+    office_chairs: int = typer.Option(0, "--office-chairs", min=0, help="swivel office chairs (class chair) in each synthetic room, beside its furniture: hard negatives for the person class"),
+    paste_chairs: bool = typer.Option(False, "--paste-chairs", help="real backgrounds, 2D pasting: paste the room's chairs (labelled chair) along with its movers"),
 ) -> None:
     """Render a labelled COCO instance set from the synthetic scene generator (rooms, or movers composited into real frames)."""
     from semslam_plugins.yolact.render import RenderOptions, render_dataset
@@ -94,6 +96,8 @@ def render(
         near_share=near_share,
         recolour=recolour,
         photo_texture=photo_texture,
+        office_chairs=office_chairs,
+        paste_chairs=paste_chairs,
     )
     t0 = time.monotonic()
     with console.status("rendering") as status:
@@ -101,6 +105,21 @@ def render(
             path = render_dataset(out_dir, opts, progress=lambda i, n: status.update(f"rendering scene {i}/{n}"), workers=workers)
     coco = json.loads(path.read_text())
     console.print(f"wrote {len(coco['images'])} images, {len(coco['annotations'])} instances to {path} in {time.monotonic() - t0:.0f} s")
+
+
+@app.command()
+def merge(
+    out_dir: Path = typer.Argument(..., help="the joined COCO folder"),
+    sources: list[Path] = typer.Argument(..., help="rendered COCO folders (annotations.json + images)"),
+) -> None:
+    """Join rendered COCO folders into one training set (the split by scene of each is kept)."""
+    from semslam_plugins.yolact.render import merge_datasets
+
+    _setup_logging()
+    with user_errors():
+        path = merge_datasets(out_dir, sources)
+    coco = json.loads(path.read_text())
+    console.print(f"wrote {len(coco['images'])} images, {len(coco['annotations'])} instances from {len(sources)} sets to {path}")
 
 
 @app.command()

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +34,7 @@ import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from semslam import BY_ID, THING_CLASSES, PluginError
+from semslam import BY_ID, BY_NAME, THING_CLASSES, PluginError
 from semslam_plugins.yolact.data import ANNOTATIONS
 
 log = logging.getLogger(__name__)
@@ -95,6 +97,8 @@ class RenderOptions:
     min_area_real: int = 150  # real backgrounds: smaller visible pieces of a mover are not annotated
     recolour: float = 0.0  # per mover and frame: the probability of a colour change (whole, upper or lower part)
     photo_texture: float = 0.0  # per mover and frame: the probability of a texture from a real photo crop
+    office_chairs: int = 0  # swivel office chairs (class chair) in each synthetic room beside its furniture: hard negatives for the person class
+    paste_chairs: bool = False  # 2D pasting: the room's chairs are pasted (and labelled) along with its movers
 
 
 @dataclass(frozen=True)
@@ -223,13 +227,13 @@ def vary_appearance(rgb: np.ndarray, masks: list[np.ndarray], rng: np.random.Gen
     return out
 
 
-def _sequence(seed: int, frames: int, width: int, height: int, people: int, background: str | None = None, mover_distance: tuple[float, float] | None = None):
+def _sequence(seed: int, frames: int, width: int, height: int, people: int, background: str | None = None, mover_distance: tuple[float, float] | None = None, office_chairs: int = 0):
     try:
         from semslam import SyntheticOptions
         from semslam.sim import SyntheticSequence
     except ImportError as e:
         raise PluginError(f"the synthetic generator is not available (semslam.sim: {e})") from e
-    return SyntheticSequence(SyntheticOptions(seed=seed, frames=frames, width=width, height=height, people=people, background=background, mover_distance=mover_distance))
+    return SyntheticSequence(SyntheticOptions(seed=seed, frames=frames, width=width, height=height, people=people, background=background, mover_distance=mover_distance, office_chairs=office_chairs))
 
 
 def _frames_showing_movers(seq, n: int, opts: RenderOptions, moving: set[int]) -> list[int]:
@@ -250,12 +254,13 @@ def _render_scene(job: tuple[int, int, RenderOptions, str]) -> list[dict[str, An
     plan = scene_plan(seed, opts)
     background = plan.background
     composite = plan.mode == "composite"
-    seq = _sequence(seed, opts.frames_span, opts.width, opts.height, people, background if composite else None, plan.distance)
+    seq = _sequence(seed, opts.frames_span, opts.width, opts.height, people, background if composite else None, plan.distance, 0 if composite else opts.office_chairs)
     n = len(seq.poses) if composite else opts.frames_span
     wanted = sorted(set(np.linspace(0, n - 1, min(opts.frames_per_scene, n)).round().astype(int).tolist()))
     rng = np.random.default_rng([seed, 0xA99])
     photos = _photo_pool(background or (opts.backgrounds[int(rng.integers(len(opts.backgrounds)))] if opts.backgrounds else None), rng) if opts.photo_texture > 0 else []
     moving = {c.id for c in THING_CLASSES if c.moving}
+    pasted = moving | ({BY_NAME["chair"].id} if opts.paste_chairs else set())
     real_files = _real_files(background) if plan.mode == "paste" else []
     if plan.mode == "paste" and not real_files:
         raise PluginError(f"{background}: no rgb/*.png or rgb/*.jpg frames to paste movers into")
@@ -273,7 +278,7 @@ def _render_scene(job: tuple[int, int, RenderOptions, str]) -> list[dict[str, An
             photo = cv2.imread(str(real_files[int(rng.integers(len(real_files)))]), cv2.IMREAD_COLOR)
             if photo is None:
                 raise PluginError(f"{background}: cannot read a frame")
-            rgb, objs = paste_movers(cv2.cvtColor(photo, cv2.COLOR_BGR2RGB), rgb, [(c, m.astype(np.uint8)) for c, m in objs if c in moving], rng, opts.paste_scale)
+            rgb, objs = paste_movers(cv2.cvtColor(photo, cv2.COLOR_BGR2RGB), rgb, [(c, m.astype(np.uint8)) for c, m in objs if c in pasted], rng, opts.paste_scale)
             objs = [(c, m) for c, m in objs if int(m.sum()) >= opts.min_area_real]
         if opts.recolour > 0 or opts.photo_texture > 0:
             rgb = vary_appearance(rgb, [m for cid, m in objs if cid in moving], rng, opts, photos)
@@ -359,6 +364,50 @@ def render_dataset(out_dir: str | Path, opts: RenderOptions, progress: Callable[
         raise PluginError(f"no synthetic scene could be rendered; first error: {next(iter(failed.values()), '?')}")
     log.info("rendered %d scenes (%d failed) into %s", len(done_scenes), len(failed), out)
     return path
+
+
+def merge_datasets(out_dir: str | Path, sources: list[str | Path]) -> Path:
+    """Join rendered COCO folders into one (``images/`` hard-linked where the file system allows,
+    else copied; image and annotation ids renumbered; each image keeps its ``scene``, so the
+    split by scene of a source's images is the same in the joined set). Two sources holding the
+    same image name, or the same scene, are refused: their scenes would mix."""
+    from semslam_plugins.yolact.data import read_coco
+
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    images: list[dict[str, Any]] = []
+    anns: list[dict[str, Any]] = []
+    owner: dict[str, Path] = {}
+    scenes: dict[str, Path] = {}
+    infos = []
+    for src in map(Path, sources):
+        coco = read_coco(src)
+        infos.append({"source": src.name, **{k: v for k, v in coco.get("info", {}).items() if k in ("seeds", "options")}})
+        own_scenes = {str(im.get("scene", im["id"])) for im in coco["images"]}
+        for sc in own_scenes:
+            if sc in scenes:
+                raise PluginError(f"{src}: scene {sc} is also in {scenes[sc]}; render the sets from different seeds")
+            scenes[sc] = src
+        by_image: dict[int, list[dict[str, Any]]] = {}
+        for a in coco["annotations"]:
+            by_image.setdefault(a["image_id"], []).append(a)
+        for im in coco["images"]:
+            name = im["file_name"]
+            if name in owner:
+                raise PluginError(f"{src}: image {name} is also in {owner[name]}")
+            owner[name] = src
+            dst = out / name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if not dst.exists():
+                try:
+                    os.link(src / name, dst)
+                except OSError:
+                    shutil.copy2(src / name, dst)
+            image_id = len(images) + 1
+            for a in by_image.get(im["id"], []):
+                anns.append({**a, "id": len(anns) + 1, "image_id": image_id})
+            images.append({**im, "id": image_id})
+    return write_coco(out, images, anns, {"merged": infos})
 
 
 def write_coco(out: Path, images: list[dict], anns: list[dict], info: dict[str, Any] | None = None) -> Path:

@@ -55,6 +55,18 @@ class Materials:
         self._rows.append((k, sc, c1, c2, d, off, sharp))
         return len(self._rows) - 1
 
+    def add_dull(self, rng: np.random.Generator, kind: int | None = None) -> int:
+        """A material as :meth:`add`, in the black, grey and faded colours of office upholstery and plastics."""
+        i = self.add(rng, kind)
+        k, sc, c1, c2, d, off, sharp = self._rows[i]
+        v = rng.uniform(0.06, 0.55)
+        s = rng.uniform(0.0, 0.3)
+        h = rng.random()
+        c1 = np.array(colorsys.hsv_to_rgb(h, s, v))
+        c2 = np.array(colorsys.hsv_to_rgb(h, s * rng.uniform(0.5, 1.0), np.clip(v * rng.uniform(0.6, 1.4), 0.03, 0.7)))
+        self._rows[i] = (k, sc, c1, c2, d, off, sharp)
+        return i
+
     def add_photo(self, image: np.ndarray, rng: np.random.Generator, width_m: float) -> int:
         """A material showing ``image`` (H x W x 3 uint8 RGB), ``width_m`` metres wide, tiled mirrored.
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from semslam.classes import class_id
-from semslam.sim.geometry import Mesh, Part, _rot_z, _tf, box_mesh, cylinder_mesh, ellipsoid_mesh
+from semslam.sim.geometry import Mesh, Part, _rot_y, _rot_z, _tf, box_mesh, cylinder_mesh, ellipsoid_mesh
 from semslam.sim.materials import CHECKER, DOTS, GRADIENT, MARBLE, NOISE, STRIPES, WOOD, Materials
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,12 @@ def _furniture(kind: str, rng: np.random.Generator, M: Materials) -> tuple[list[
         bh = rng.uniform(0.35, 0.5)
         out.append((box_mesh(0.04, s, bh, (-s / 2 + 0.02, 0, sh + 0.025 + bh / 2)), m1 if rng.random() < 0.5 else m2))
         return out, False
+    if kind == "office_chair":  # mostly in the dull colours of real ones
+        if rng.random() < 0.6:
+            m1 = M.add_dull(rng)
+        if rng.random() < 0.8:
+            m2 = M.add_dull(rng)
+        return _office_chair(rng, M, m1, m2), False
     if kind == "cabinet":
         w, d, h = rng.uniform(0.5, 1.6), rng.uniform(0.35, 0.6), rng.uniform(0.7, 2.0)
         out.append((box_mesh(d, w, h - 0.08, (0, 0, 0.08 + (h - 0.08) / 2)), m1))
@@ -141,6 +147,53 @@ def _furniture(kind: str, rng: np.random.Generator, M: Materials) -> tuple[list[
     return out, rng.random() < 0.4
 
 
+def _office_chair(rng: np.random.Generator, M: Materials, fabric: int, frame: int) -> list[tuple[Mesh, int]]:
+    """A swivel office chair: five-spoke base on casters, gas column, seat, a tilted backrest
+    (square or rounded, low or tall), sometimes armrests. Its build and size vary widely: seen
+    from the side or the back it has a person's outline at a desk, which a person detector must
+    learn to tell apart."""
+    out: list[tuple[Mesh, int]] = []
+    spoke = rng.uniform(0.26, 0.36)
+    base_z = rng.uniform(0.06, 0.1)
+    yaw0 = rng.uniform(0, 2 * np.pi / 5)
+    caster = M.add(rng) if rng.random() < 0.3 else frame
+    for k in range(5):
+        a = yaw0 + 2 * np.pi * k / 5
+        R = _rot_z(a)
+        out.append((box_mesh(spoke, 0.045, 0.035, (spoke / 2, 0, base_z)).transformed(_tf(R)), frame))
+        c = R @ np.array([spoke - 0.02, 0.0, 0.0])
+        out.append((ellipsoid_mesh(0.028, 0.022, 0.028, 5, 8).transformed(_tf(t=(c[0], c[1], 0.028))), caster))
+    sh = rng.uniform(0.42, 0.56)
+    cr = rng.uniform(0.022, 0.04)
+    out.append((cylinder_mesh(cr, sh - base_z, 10).transformed(_tf(t=(0, 0, base_z))), frame))
+    sw, sd, st = rng.uniform(0.42, 0.54), rng.uniform(0.4, 0.52), rng.uniform(0.05, 0.11)
+    if rng.random() < 0.5:
+        out.append((box_mesh(sd, sw, st, (0, 0, sh + st / 2)), fabric))
+    else:
+        out.append((ellipsoid_mesh(sd / 2, sw / 2, st / 2 + 0.01, 6, 14).transformed(_tf(t=(0, 0, sh + st / 2))), fabric))
+    bw = sw * rng.uniform(0.8, 1.05)
+    bh = rng.uniform(0.35, 0.8)  # low backrest to a tall executive one
+    bt = rng.uniform(0.04, 0.1)
+    gap = rng.uniform(0.06, 0.16)
+    tilt = rng.uniform(0.05, 0.3)  # leaning back
+    back_fabric = fabric if rng.random() < 0.75 else M.add(rng)
+    pivot = np.array([-sd / 2 + bt / 2, 0.0, sh + st + gap])
+    R = _rot_y(-tilt)
+    if rng.random() < 0.5:
+        back = box_mesh(bt, bw, bh, (0, 0, bh / 2))
+    else:
+        back = ellipsoid_mesh(bt / 2 + 0.01, bw / 2, bh / 2, 8, 14).transformed(_tf(t=(0, 0, bh / 2)))
+    out.append((back.transformed(_tf(R, pivot)), back_fabric))
+    out.append((box_mesh(0.03, 0.05, gap + 0.12, (-sd / 2 + bt / 2 - 0.015, 0, sh + st + gap / 2 - 0.04)), frame))  # the backrest's support
+    if rng.random() < 0.5:  # armrests
+        ah = rng.uniform(0.18, 0.26)
+        for s in (-1, 1):
+            y = s * (sw / 2 - 0.02)
+            out.append((box_mesh(0.04, 0.03, ah, (0, y, sh + st + ah / 2)), frame))
+            out.append((box_mesh(rng.uniform(0.22, 0.3), 0.06, 0.03, (0.02, y, sh + st + ah)), frame))
+    return out
+
+
 FURNITURE_KINDS = ("table", "chair", "cabinet", "sofa", "tv", "plant", "box")
 
 
@@ -206,8 +259,10 @@ def place_furniture(
     cam_xy: np.ndarray,
     keep_out: list[tuple[np.ndarray, float]],
     parts: list[Part],
+    office_chairs: int = 0,
 ) -> list[StaticObject]:
-    """Place up to ``count`` random pieces of furniture in the room; append their parts to ``parts``.
+    """Place up to ``count`` random pieces of furniture in the room, then up to ``office_chairs``
+    swivel office chairs (class ``chair``); append their parts to ``parts``.
 
     A piece stays inside the room, clear of the camera path (ground-plane points ``cam_xy``), of
     the pieces placed before it, and of each ``(points, radius)`` in ``keep_out`` (the movers'
@@ -218,10 +273,13 @@ def place_furniture(
     objects: list[StaticObject] = []
     order = list(rng.permutation(FURNITURE_KINDS))
     iid = 1
-    for k in range(count):
-        kind = order[k % len(order)]
-        if k % len(order) == len(order) - 1:
-            order = list(rng.permutation(FURNITURE_KINDS))
+    for k in range(count + office_chairs):
+        if k >= count:
+            kind = "office_chair"
+        else:
+            kind = order[k % len(order)]
+            if k % len(order) == len(order) - 1:
+                order = list(rng.permutation(FURNITURE_KINDS))
         meshes, at_wall = _furniture(kind, rng, M)
         local = Mesh.merge([m for m, _ in meshes])
         lmin = local.v.min(0)
@@ -260,10 +318,11 @@ def place_furniture(
         if not ok:
             log.debug("furniture %d (%s): no free place found, skipped", k, kind)
             continue
-        cid = class_id(kind)
+        name = "chair" if kind == "office_chair" else str(kind)
+        cid = class_id(name)
         for mesh, mat in meshes:
             parts.append(Part(mesh.transformed(Tw), mat, cid, iid))
         placed.append((lo, hi))
-        objects.append(StaticObject(iid, cid, str(kind), (lo + hi) / 2, hi - lo))
+        objects.append(StaticObject(iid, cid, name, (lo + hi) / 2, hi - lo))
         iid += 1
     return objects

@@ -76,7 +76,7 @@ class SyntheticSequence:
             self.movers = self._make_movers(rng)
             keep_out = [(np.stack([m.position(t) for t in np.linspace(0, T, 80)] + list(m.path.sample(48))), m.radius) for m in self.movers]
         parts = room_parts(rng, self.materials, self.room_size)
-        self.objects = place_furniture(rng, self.materials, self.room_size, opts.furniture, self._cam_dense[:, :2], keep_out, parts)
+        self.objects = place_furniture(rng, self.materials, self.room_size, opts.furniture, self._cam_dense[:, :2], keep_out, parts, opts.office_chairs)
         for k, m in enumerate(self.movers):  # instance ids after the furniture's
             m.instance_id = len(self.objects) + 1 + k
             m.tris.inst[:] = m.instance_id

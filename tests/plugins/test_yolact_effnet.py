@@ -166,6 +166,31 @@ def test_render_over_a_real_background_writes_valid_coco(seven_scenes, tmp_path)
     assert people, "no person rendered"
 
 
+def test_office_chairs_are_pasted_as_chairs_and_sets_merge_by_scene(seven_scenes, tmp_path):
+    from semslam import PluginError
+    from semslam_plugins.yolact.render import merge_datasets
+
+    opts = RenderOptions(scenes=3, frames_per_scene=2, seed=5000, people=(1, 1), width=320, height=240, backgrounds=(str(seven_scenes),), real_share=0.7, office_chairs=3, paste_chairs=True)
+    render_dataset(tmp_path / "chairs", opts)
+    coco = _check_coco(tmp_path / "chairs")
+    chair = next(c["id"] for c in coco["categories"] if c["name"] == "chair")
+    modes = {im["id"]: im.get("mode", "room") for im in coco["images"]}
+    assert {modes[a["image_id"]] for a in coco["annotations"] if a["category_id"] == chair} >= {"paste"}  # chairs over real photos
+    render_dataset(tmp_path / "plain", RenderOptions(scenes=2, frames_per_scene=2, seed=6000, people=(1, 1), width=320, height=240))
+    merge_datasets(tmp_path / "joined", [tmp_path / "chairs", tmp_path / "plain"])
+    joined = _check_coco(tmp_path / "joined")
+    plain = json.loads((tmp_path / "plain" / "annotations.json").read_text())
+    assert len(joined["images"]) == len(coco["images"]) + len(plain["images"])
+    assert len(joined["annotations"]) == len(coco["annotations"]) + len(plain["annotations"])
+    assert len({a["id"] for a in joined["annotations"]}) == len(joined["annotations"])
+    # each image keeps its scene (the split is by scene) and its file
+    scenes = lambda c: sorted(str(im["scene"]) for im in c["images"])  # noqa: E731
+    assert scenes(joined) == sorted(scenes(coco) + scenes(plain))
+    assert all((tmp_path / "joined" / im["file_name"]).is_file() for im in joined["images"])
+    with pytest.raises(PluginError, match=r"scene 500\d is also in"):
+        merge_datasets(tmp_path / "twice", [tmp_path / "chairs", tmp_path / "chairs"])
+
+
 def test_pasted_movers_may_leave_the_image_and_hide_each_other():
     rng = np.random.default_rng(3)
     frame = np.full((120, 160, 3), 200, np.uint8)
