@@ -19,6 +19,13 @@ person mask F1: the pixels of the union of the person detections scoring at leas
 ground-truth people, summed over the set. ``--target`` names the figure both must reach
 (default 0.7). Timing is skipped unless ``--speed`` is given too.
 
+With ``--real DIR`` (a real TUM-layout sequence with ground-truth poses and no masks, e.g.
+``bonn_crowd_830-909``) it prints per model the person detections per frame (score at least
+``--f1-score``) and how many of them lie on static structure: at least 80 % of their pixels
+hold depth that, moved with the ground-truth poses into the frames 10 before and after, meets
+the depth seen there (a chair, a desk, or a person standing still); ``--sheet PNG`` draws four
+frames per model.
+
     python benchmarks/bench_yolact.py --accuracy data/eval_7s100 --accuracy data/eval_7s400 \
         --weights plugins/yolact/weights/NEW.pt --compare plugins/yolact/weights/yolact_small_synth_320.pt --threads 1
 """
@@ -94,6 +101,97 @@ def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target:
     return out
 
 
+def static_pixels(frames: list, i: int, gap: int, abs_m: float = 0.04, rel: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Which pixels of frame ``i`` show static structure, judged with the ground-truth poses: its depth,
+    moved into frames ``i - gap`` and ``i + gap``, is not seen through there (a neighbour's reading
+    beyond ``z + abs_m + rel * z`` means what stood there left; a nearer one hides the place and says
+    nothing). Returns ``static`` and ``known`` (depth in ``i`` and a neighbour that saw the place)."""
+    f = frames[i]
+    K = f.intrinsics
+    h, w = f.depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    z = f.depth
+    X = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z, np.ones_like(z)], -1).reshape(-1, 4)
+    static = (z > 0).reshape(-1)
+    known = np.zeros_like(static)
+    for j in (i - gap, i + gap):
+        if not 0 <= j < len(frames):
+            continue
+        g = frames[j]
+        Y = (np.linalg.inv(g.gt_pose) @ f.gt_pose @ X.T).T
+        zj = Y[:, 2]
+        ok = (z.reshape(-1) > 0) & (zj > 0.1)
+        uj = np.full(len(Y), -1)
+        vj = np.full(len(Y), -1)
+        uj[ok] = np.rint(Y[ok, 0] / zj[ok] * K.fx + K.cx).astype(int)
+        vj[ok] = np.rint(Y[ok, 1] / zj[ok] * K.fy + K.cy).astype(int)
+        ok &= (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
+        dj = np.zeros(len(Y))
+        dj[ok] = g.depth[vj[ok], uj[ok]]
+        tol = abs_m + rel * zj
+        ok &= (dj > 0) & (dj > zj - tol)  # nearer in the neighbour: hidden there, no evidence
+        known |= ok
+        static &= ~ok | (dj < zj + tol)  # the neighbour sees through the place: what was there moved
+    known &= (z > 0).reshape(-1)
+    return (static & known).reshape(h, w), known.reshape(h, w)
+
+
+def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min_score: float = 0.4, static_share: float = 0.8, sheet: str | None = None) -> dict:
+    """Person detections on a real sequence with ground-truth poses and no masks (``bonn_crowd_830-909``):
+    per frame, how many person detections score at least ``min_score``, and how many of those lie
+    on static structure (at least ``static_share`` of their pixels with known depth pass
+    :func:`static_pixels`: a chair, a desk; or a person standing still)."""
+    import cv2
+
+    from semslam.datasets.tum import TumSequence
+    from semslam_plugins.yolact.evaluate import eval_options
+
+    seq = TumSequence(folder)
+    n = min(frames, len(seq))
+    fr = [seq.frame(i) for i in range(n)]
+    if any(f.gt_pose is None for f in fr):
+        raise SystemExit(f"{folder}: every frame needs a ground-truth pose (groundtruth.txt)")
+    stat = [static_pixels(fr, i, gap) for i in range(n)]
+    out: dict = {}
+    print(f"{'model':<36} {'frames':>6} {'people/frame':>12} {'on static/frame':>15} {'static share of person px':>26}")
+    tiles = []
+    for wpath in weights:
+        model = load_weights(wpath)
+        o = eval_options(model)
+        o.score_threshold = min_score
+        pred = Predictor(model, o)
+        person = model.arch.class_names.index("person")
+        n_det = n_static = 0
+        px_static = px_known = 0
+        row_tiles = []
+        for i, f in enumerate(fr):
+            d = pred(f.rgb)
+            st, kn = stat[i]
+            img = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR) if sheet and i % max(1, n // 4) == 0 and len(row_tiles) < 4 else None
+            for k in np.nonzero(d.classes == person)[0]:
+                m = d.masks[k]
+                s_k, k_k = int((m & st).sum()), int((m & kn).sum())
+                n_det += 1
+                px_static += s_k
+                px_known += k_k
+                on_static = k_k > 0 and s_k >= static_share * k_k
+                n_static += on_static
+                if img is not None:
+                    cnt, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                    cv2.drawContours(img, cnt, -1, (0, 0, 255) if on_static else (0, 255, 0), 2)
+                    x0, y0 = int(d.boxes[k][0]), int(d.boxes[k][1])
+                    cv2.putText(img, f"{d.scores[k]:.2f}", (x0, max(12, y0 + 14)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+            if img is not None:
+                row_tiles.append(cv2.resize(img, (320, 240)))
+        tiles.append(np.hstack(row_tiles) if row_tiles else None)
+        share = px_static / px_known if px_known else float("nan")
+        out[Path(wpath).name] = {"frames": n, "person_detections_per_frame": n_det / n, "on_static_per_frame": n_static / n, "static_share_of_person_pixels": share, "min_score": min_score}
+        print(f"{Path(wpath).name:<36} {n:>6} {n_det / n:>12.2f} {n_static / n:>15.2f} {share:>26.3f}", flush=True)
+    if sheet and all(t is not None for t in tiles):
+        cv2.imwrite(sheet, np.vstack(tiles))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=30)
@@ -106,9 +204,15 @@ def main() -> None:
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
     ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
+    ap.add_argument("--real", metavar="DIR", help="a real TUM-layout sequence with ground-truth poses and no masks: person detections per frame, and how many lie on static structure")
+    ap.add_argument("--real-frames", type=int, default=80, help="with --real: frames used")
+    ap.add_argument("--sheet", metavar="PNG", help="with --real: a contact sheet of four frames per model (green: a person detection on moving structure, red: on static)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.real:
+        print(json.dumps({"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet)}, indent=2))
+        return
     if args.accuracy:
         acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target)
         if not args.speed:
