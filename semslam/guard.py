@@ -51,7 +51,8 @@ import numpy as np
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
-COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised")
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released")
+QUIET_NEVER = 1000  # the quiet count of a masked pixel that never showed motion evidence
 
 
 @dataclass
@@ -149,6 +150,8 @@ class MaskGuard:
         self._prev_hold: np.ndarray | None = None  # frames since its pixels last showed motion evidence
         self._prev_seen: np.ndarray | None = None  # frames in which its pixels showed motion evidence (capped)
         self._prev_depth: np.ndarray | None = None
+        self._prev_quiet: np.ndarray | None = None  # frames since its pixels last showed motion (tracks off the camera motion, depth seen through)
+        self._dense_hist: list[tuple[np.ndarray, np.ndarray]] = []  # (depth, mask-blind pose) of the last frames, newest first (dense_release)
 
     # -- motion (before the detectors) ------------------------------------------------------------
 
@@ -162,6 +165,7 @@ class MaskGuard:
         """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc)."""
         if exact or frame.depth is None or motion is None:
             self._remember(None, None, None, None)
+            self._dense_hist = []
             return GuardDecision(proposal, {k: 0 for k in COUNTERS}, checked=False)
         o = self.opt
         tsize = self.tracker.size
@@ -206,7 +210,8 @@ class MaskGuard:
         S = P | _disks(P.shape, vi[off], ui[off], r)
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
-        C, hold, seen = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros)
+        C, hold, seen, quiet = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros, zeros + QUIET_NEVER)
+        C_raw = C.copy()  # everything carried (quiet counts of the whole last mask)
         # a segment the last frame's mask covered (fill share) that the proposal still covers in
         # part stays dynamic whole: a flat mover's interior, which looks static to the detectors
         # (it lies where the mover's own surface was), does not drop out while its edges are seen
@@ -287,6 +292,20 @@ class MaskGuard:
         local[0] = False
         keep_px |= S & local[labels]
         dyn_px = dyn[labels] & (labels > 0)
+        # dense release: a masked piece that no track says moves, whose depth meets what the
+        # frames dense_frames back saw there (plain surfaces, which hold no track: a chair a
+        # segmenter takes for a person)
+        moved_now = np.zeros(P.shape, bool)  # motion evidence of this frame, for the quiet count
+        if o.dense_release:
+            dense = self._dense_checks(depth, motion, K)
+            if dense and (dyn_px | keep_px).any():
+                released, moved_now = self._dense_release(dyn_px | keep_px, dense, C_raw, quiet, vi[off], ui[off], r)
+                if released.any():
+                    counts["dense_released"] += int(cv2.connectedComponents(released.astype(np.uint8), connectivity=8)[0] - 1)
+                    dyn &= ~(np.bincount(labels[released], minlength=nl) >= np.maximum(areas, 1) * 0.5)
+                    dyn[0] = False
+                    keep_px &= ~released
+                    dyn_px = dyn[labels] & (labels > 0) & ~released
         # floor: the odometry keeps at least static_floor of the valid depth
         nvalid = max(int(valid.sum()), 1)
 
@@ -343,7 +362,10 @@ class MaskGuard:
         evidence = final_small & S
         new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
-        self._remember(final_small, new_hold, depth, new_seen)
+        new_quiet = np.where(moved_now, 0, np.where(C_raw, np.minimum(quiet + 1, QUIET_NEVER), QUIET_NEVER)).astype(np.int32)
+        self._remember(final_small, new_hold, depth, new_seen, new_quiet)
+        if o.dense_release:
+            self._dense_hist = [(depth, motion.pose.copy()), *self._dense_hist][: max(o.dense_frames)] if motion.ok else []
         ahead = None
         if o.lookahead > 0:
             open_ = fillable & ~dyn & ~static_ok
@@ -417,20 +439,92 @@ class MaskGuard:
         loss = float(on_masked.sum()) / total_on
         return GuardDecision(mask, counts, share, loss, True, rec.proposal & ~mask, mask & ~rec.proposal, rec)
 
-    def _remember(self, mask, hold, depth, seen) -> None:
-        self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen = mask, hold, depth, seen
+    def _remember(self, mask, hold, depth, seen, quiet=None) -> None:
+        self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen, self._prev_quiet = mask, hold, depth, seen, quiet
 
-    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _dense_checks(self, depth: np.ndarray, motion: CameraMotion, K) -> list[tuple[np.ndarray, np.ndarray]]:
+        """This frame's depth moved into each frame ``dense_frames`` back (the mask-blind poses):
+        per pixel whether that frame saw the place (``known``: its reading is not nearer, which would
+        hide it) and whether it saw through it (``moved``: a reading beyond the point, so what
+        stands there now was elsewhere then)."""
+        o = self.opt
+        if not motion.ok:
+            return []
+        h, w = depth.shape
+        if getattr(self, "_rays_key", None) != (w, h, K.fx, K.fy, K.cx, K.cy):
+            v, u = np.mgrid[0:h, 0:w]
+            self._rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy], -1).reshape(-1, 2)
+            self._rays_key = (w, h, K.fx, K.fy, K.cx, K.cy)
+        z = depth.reshape(-1)
+        X = np.concatenate([self._rays * z[:, None], z[:, None]], 1)
+        has = z > 0
+        out = []
+        for back in o.dense_frames:
+            if back > len(self._dense_hist):
+                return out
+            d_old, pose_old = self._dense_hist[back - 1]
+            T = np.linalg.inv(pose_old) @ motion.pose
+            Y = X @ T[:3, :3].T + T[:3, 3]
+            u, v, front = project(Y, K)
+            u, v = np.rint(u), np.rint(v)
+            ok = has & front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+            d = np.zeros(len(z), np.float32)
+            d[ok] = d_old[v[ok].astype(int), u[ok].astype(int)]
+            zy = Y[:, 2]
+            tol = o.inlier_abs_m + o.inlier_rel * zy
+            ok &= (d > 0) & (d > zy - tol)
+            out.append((ok.reshape(h, w), (ok & (d > zy + tol)).reshape(h, w)))
+        return out
+
+    def _dense_release(self, masked, dense, carried, quiet, v_off, u_off, radius) -> tuple[np.ndarray, np.ndarray]:
+        """The pieces of ``masked`` that the dense check finds static: no track off the camera
+        motion on them, no motion in the last ``release_frames`` frames where the memory carries
+        them (a mover that paused stays masked), and in every checked earlier frame (all of
+        ``dense_frames``) at least ``dense_known`` of the piece seen and at most
+        ``dense_moved_px`` pixels per outline pixel seen through. Only the piece's inside counts:
+        the rounding of the projection puts a one-pixel seam of any object's outline on the
+        background behind it, and a track on the outline (a corner against the background)
+        drifts along it. Also returns this frame's motion evidence on the pieces for the memory's
+        quiet count: the seen-through pixels of the pieces that fail on them, and the
+        surroundings (``radius``) of the tracks off the camera motion inside a piece."""
+        o = self.opt
+        n, comp = cv2.connectedComponents(masked.astype(np.uint8), connectivity=8)
+        area = np.bincount(comp.ravel(), minlength=n)
+        inner = cv2.erode(masked.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+        perim = np.bincount(comp[masked & ~inner], minlength=n)
+        core = cv2.erode(masked.astype(np.uint8), np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+        ok = np.ones(n, bool)
+        ok[0] = False
+        evidence = np.zeros(masked.shape, bool)
+        if len(v_off):
+            inside = core[v_off, u_off]
+            ok &= np.bincount(comp[v_off[inside], u_off[inside]], minlength=n) == 0
+            evidence |= _disks(masked.shape, v_off[inside], u_off[inside], radius) & masked
+        recent = carried & (quiet < o.release_frames)
+        ok &= np.bincount(comp[recent], minlength=n) <= 0.1 * area
+        moving = np.zeros(n, bool)
+        moved_any = np.zeros(masked.shape, bool)
+        for known, moved in dense:
+            mv = moved & inner
+            moved_any |= mv
+            moving |= np.bincount(comp[mv], minlength=n) > o.dense_moved_px * perim
+            ok &= np.bincount(comp[known], minlength=n) >= o.dense_known * np.maximum(area, 1)
+        moving[0] = False
+        ok &= ~moving & (len(dense) == len(o.dense_frames))
+        return ok[comp] & masked, evidence | (moved_any & moving[comp])
+
+    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The previous final mask moved into this frame (its pixels lifted with the previous
-        depth, moved by the camera motion, projected), and each carried pixel's hold and seen counts."""
+        depth, moved by the camera motion, projected), and each carried pixel's hold, seen and quiet counts."""
         C = np.zeros(depth.shape, bool)
         hold = np.zeros(depth.shape, np.int32)
         seen = np.zeros(depth.shape, np.int32)
+        quiet = np.full(depth.shape, QUIET_NEVER, np.int32)
         if self._prev_mask is None or not self._prev_mask.any():
-            return C, hold, seen
+            return C, hold, seen, quiet
         vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
         if not len(vs):
-            return C, hold, seen
+            return C, hold, seen, quiet
         X, _ = lift(np.stack([us, vs], 1).astype(np.float64), self._prev_depth, K, 0.0, np.inf)
         Tc = np.linalg.inv(motion.T_prev_cur)
         u, v, front = project(X @ Tc[:3, :3].T + Tc[:3, 3], K)
@@ -441,9 +535,12 @@ class MaskGuard:
         C[v, u] = True
         hold[v, u] = hv
         seen[v, u] = sv
+        if self._prev_quiet is not None:
+            quiet[v, u] = self._prev_quiet[vs[ok], us[ok]]
         k = np.ones((3, 3), np.uint8)
         Cd = cv2.morphologyEx(C.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0  # the forward warp's holes closed, its outline kept
         holes = Cd & ~C
         hold[holes] = cv2.dilate(hold.astype(np.float32), k).astype(np.int32)[holes]  # a hole takes a neighbour's count
         seen[holes] = cv2.dilate(seen.astype(np.float32), k).astype(np.int32)[holes]
-        return Cd & valid, hold, seen
+        quiet[holes] = cv2.erode(quiet.astype(np.float32), k).astype(np.int32)[holes]  # the most recent motion of a neighbour
+        return Cd & valid, hold, seen, quiet

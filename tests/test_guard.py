@@ -198,6 +198,38 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
 
 
+PLAIN = np.full((1024, 1024, 3), 128, np.uint8)  # a plain grey panel: no corner, no LK track on it
+
+
+def test_the_dense_check_releases_a_plain_static_object_a_segmenter_took_for_a_mover():
+    """A plain panel that stands still, proposed as dynamic in every frame (a chair taken for a
+    person): no track on it can say it is static, but its depth, moved into the frames 3 and 6
+    back, meets what they saw; with ``dense_release`` it is released from the eighth frame on
+    (the first frame has no motion, so the sixth frame back is known from then)."""
+    frames = sequence(14, panel_step=0.0, panel_tex=PLAIN)
+    props = [f.gt_dynamic.copy() for f in frames]
+    plain = _run_guard(frames, props)
+    assert sum(f1(d.mask, f.gt_dynamic) > 0.9 for d, f in zip(plain, frames)) >= 12  # the tracks at its corners seldom release it
+    dense = _run_guard(frames, props, dense_release=True)
+    assert all(d.counts["dense_released"] == 0 for d in dense[:7])
+    assert all(f1(d.mask, f.gt_dynamic) < 0.1 for d, f in zip(dense[7:], frames[7:]))
+    assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 6  # (on a frame where the tracks release it first, they do)
+
+
+def test_the_dense_check_keeps_a_plain_mover_and_a_mover_that_paused():
+    """The same plain panel sliding 2 cm a frame is seen through at its leading edge and stays
+    masked; once it stops, the memory keeps it for ``release_frames`` frames before the dense
+    check may let it go."""
+    frames = sequence(30, panel_tex=PLAIN, pause_from=10)
+    props = [f.gt_dynamic.copy() for f in frames]
+    d = _run_guard(frames, props, dense_release=True, release_frames=12)
+    assert min(f1(d[i].mask, frames[i].gt_dynamic) for i in range(0, 21)) > 0.85
+    assert sum(x.counts["dense_released"] for x in d[:21]) == 0
+    late = d[22:]  # quiet for more than 12 frames: let go (a stray track off the camera motion on it holds it for a frame)
+    assert sum(f1(x.mask, f.gt_dynamic) < 0.1 for x, f in zip(late, frames[22:])) >= 6
+    assert sum(x.counts["dense_released"] >= 1 for x in late) >= 4
+
+
 def test_a_mask_over_the_static_scene_is_released():
     # a detector that marks the whole wall (a ghost of the background model, say) and nothing else
     frames = sequence(10)
