@@ -25,6 +25,15 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   re-decided (:meth:`MaskGuard.revise`) once the next frames are checked: its segments whose
   tracks then moved off the camera motion are added, whole when that evidence reaches far
   enough, else where it reaches;
+* **dense release** (``dense_release``): a masked piece that a segmenter's class verdict alone
+  claims (``dense_semantic`` of it; no motion detector marks it), with no track off the camera
+  motion inside it and no motion in the memory's last ``release_frames`` frames, is released when its
+  depth, moved with the mask-blind poses into the frames ``dense_frames`` back, meets what those
+  frames saw: they saw ``dense_known`` of it, and saw through it (a reading beyond the point:
+  what stands there now was elsewhere then) on at most ``dense_moved_px`` pixels per pixel of
+  its outline. A plain surface holds no track to release it (a chair a segmenter takes for a
+  person); a mover is seen through at its leading edge, and one that paused is kept by the
+  memory;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -161,8 +170,13 @@ class MaskGuard:
 
     # -- the check (after the fuser) --------------------------------------------------------------
 
-    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False) -> GuardDecision:
-        """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc)."""
+    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False, semantic: np.ndarray | None = None) -> GuardDecision:
+        """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc).
+
+        :param semantic: the proposal's pixels that only a segmenter's class verdict claims (no
+            motion detector's mask): the pieces the dense check may release (``dense_release``).
+            None: no such pixels.
+        """
         if exact or frame.depth is None or motion is None:
             self._remember(None, None, None, None)
             self._dense_hist = []
@@ -298,8 +312,8 @@ class MaskGuard:
         moved_now = np.zeros(P.shape, bool)  # motion evidence of this frame, for the quiet count
         if o.dense_release:
             dense = self._dense_checks(depth, motion, K)
-            if dense and (dyn_px | keep_px).any():
-                released, moved_now = self._dense_release(dyn_px | keep_px, dense, C_raw, quiet, vi[off], ui[off], r)
+            if dense and semantic is not None and (dyn_px | keep_px).any():
+                released, moved_now = self._dense_release(dyn_px | keep_px, _down_mask(semantic, size), dense, C_raw, quiet, vi[off], ui[off], r)
                 if released.any():
                     counts["dense_released"] += int(cv2.connectedComponents(released.astype(np.uint8), connectivity=8)[0] - 1)
                     dyn &= ~(np.bincount(labels[released], minlength=nl) >= np.maximum(areas, 1) * 0.5)
@@ -476,8 +490,10 @@ class MaskGuard:
             out.append((ok.reshape(h, w), (ok & (d > zy + tol)).reshape(h, w)))
         return out
 
-    def _dense_release(self, masked, dense, carried, quiet, v_off, u_off, radius) -> tuple[np.ndarray, np.ndarray]:
-        """The pieces of ``masked`` that the dense check finds static: no track off the camera
+    def _dense_release(self, masked, semantic, dense, carried, quiet, v_off, u_off, radius) -> tuple[np.ndarray, np.ndarray]:
+        """The pieces of ``masked`` that the dense check finds static: claimed by a segmenter
+        alone (``semantic`` holds ``dense_semantic`` of the piece: a motion detector's claim is
+        evidence of motion of its own), no track off the camera
         motion on them, no motion in the last ``release_frames`` frames where the memory carries
         them (a mover that paused stays masked), and in every checked earlier frame (all of
         ``dense_frames``) at least ``dense_known`` of the piece seen and at most
@@ -493,7 +509,7 @@ class MaskGuard:
         inner = cv2.erode(masked.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
         perim = np.bincount(comp[masked & ~inner], minlength=n)
         core = cv2.erode(masked.astype(np.uint8), np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
-        ok = np.ones(n, bool)
+        ok = np.bincount(comp[semantic & masked], minlength=n) >= o.dense_semantic * np.maximum(area, 1)
         ok[0] = False
         evidence = np.zeros(masked.shape, bool)
         if len(v_off):

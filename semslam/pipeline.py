@@ -471,7 +471,7 @@ class Pipeline:
         ctx.masks = [m for m in timed("detect", lambda: hook.semslam_detect_dynamic(frame=frame, ctx=ctx)) if m is not None]
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
-        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion)) if guard is not None else None
+        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=_segmenters_only(fused, ctx))) if guard is not None else None
         return _Front(frame, ctx, timings, fused, decision)
 
     def _back(self, front: _Front, warm_up: bool = False, later: list[_Front] | None = None):
@@ -709,6 +709,20 @@ def _mask_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     out["mask_pixel_scores"] = _scores(*(int(sum(r[f"mask_px_{k}"] for r in rows)) for k in ("tp", "fp", "fn")))
     dets = sorted({k.split("/", 1)[1] for r in rows for k in r if k.startswith("mask_px_tp/")})
     out["mask_scores_by_detector"] = {d: _scores(*(int(sum(r.get(f"mask_px_{k}/{d}", 0) for r in rows)) for k in ("tp", "fp", "fn"))) for d in dets}
+    return out
+
+
+def _segmenters_only(fused: np.ndarray, ctx: FrameContext) -> np.ndarray | None:
+    """The fused mask's pixels that only segmenters claim (no motion detector's mask holds
+    them): class verdicts, which the guard's dense check may test against the depth. None in a
+    run without a segmenter's instances."""
+    seg = {i.source for i in ctx.instances if i.source}
+    if not seg:
+        return None
+    out = fused.copy()
+    for m in ctx.masks:
+        if m.detector not in seg:
+            out &= ~m.mask
     return out
 
 

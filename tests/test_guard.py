@@ -123,12 +123,12 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
 # -- the guard ----------------------------------------------------------------------------------
 
 
-def _run_guard(frames, proposals, **options):
+def _run_guard(frames, proposals, semantic=None, **options):
     guard = MaskGuard(GuardOptions(**options))
     out = []
-    for f, p in zip(frames, proposals):
+    for i, (f, p) in enumerate(zip(frames, proposals)):
         motion = guard.observe(f, f.gt_pose)
-        out.append(guard.check(f, p, motion))
+        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i]))
     return out
 
 
@@ -202,18 +202,21 @@ PLAIN = np.full((1024, 1024, 3), 128, np.uint8)  # a plain grey panel: no corner
 
 
 def test_the_dense_check_releases_a_plain_static_object_a_segmenter_took_for_a_mover():
-    """A plain panel that stands still, proposed as dynamic in every frame (a chair taken for a
-    person): no track on it can say it is static, but its depth, moved into the frames 3 and 6
+    """A plain panel that stands still, proposed as dynamic in every frame by a segmenter alone
+    (a chair taken for a person): no track on it can say it is static, but its depth, moved into the frames 3 and 6
     back, meets what they saw; with ``dense_release`` it is released from the eighth frame on
     (the first frame has no motion, so the sixth frame back is known from then)."""
     frames = sequence(14, panel_step=0.0, panel_tex=PLAIN)
     props = [f.gt_dynamic.copy() for f in frames]
     plain = _run_guard(frames, props)
     assert sum(f1(d.mask, f.gt_dynamic) > 0.9 for d, f in zip(plain, frames)) >= 12  # the tracks at its corners seldom release it
-    dense = _run_guard(frames, props, dense_release=True)
+    dense = _run_guard(frames, props, semantic=props, dense_release=True)
     assert all(d.counts["dense_released"] == 0 for d in dense[:7])
     assert all(f1(d.mask, f.gt_dynamic) < 0.1 for d, f in zip(dense[7:], frames[7:]))
     assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 6  # (on a frame where the tracks release it first, they do)
+    # claimed by a motion detector (not a segmenter's class verdict alone), it is not the dense check's to release
+    motion_claim = _run_guard(frames, props, dense_release=True)
+    assert sum(d.counts["dense_released"] for d in motion_claim) == 0
 
 
 def test_the_dense_check_keeps_a_plain_mover_and_a_mover_that_paused():
@@ -222,7 +225,7 @@ def test_the_dense_check_keeps_a_plain_mover_and_a_mover_that_paused():
     check may let it go."""
     frames = sequence(30, panel_tex=PLAIN, pause_from=10)
     props = [f.gt_dynamic.copy() for f in frames]
-    d = _run_guard(frames, props, dense_release=True, release_frames=12)
+    d = _run_guard(frames, props, semantic=props, dense_release=True, release_frames=12)
     assert min(f1(d[i].mask, frames[i].gt_dynamic) for i in range(0, 21)) > 0.85
     assert sum(x.counts["dense_released"] for x in d[:21]) == 0
     late = d[22:]  # quiet for more than 12 frames: let go (a stray track off the camera motion on it holds it for a frame)
@@ -378,3 +381,19 @@ def test_an_interrupt_finishes_the_frames_waiting_for_the_look_ahead(tmp_path):
     assert s.metrics["interrupted"] is True
     assert seen == [1, 2, 3, 4, 5] and s.metrics["frames"] == 5  # the waiting frames were finished, nothing more
     assert len([ln for ln in (tmp_path / "r" / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]) == 5
+
+
+def test_only_the_segmenters_claims_are_the_dense_checks_to_release():
+    from types import SimpleNamespace
+
+    from semslam.pipeline import _segmenters_only
+    from semslam.types import DynamicMask
+
+    a = np.zeros((4, 6), bool)
+    a[:, :3] = True  # the segmenter's person
+    b = np.zeros((4, 6), bool)
+    b[:, 2:5] = True  # a motion detector's pixels
+    fused = a | b
+    ctx = SimpleNamespace(instances=[SimpleNamespace(source="yolact")], masks=[DynamicMask("yolact", a), DynamicMask("lk_vibe_rgbd", b)])
+    np.testing.assert_array_equal(_segmenters_only(fused, ctx), a & ~b)
+    assert _segmenters_only(fused, SimpleNamespace(instances=[], masks=[DynamicMask("lk_vibe_rgbd", b)])) is None
