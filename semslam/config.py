@@ -176,7 +176,7 @@ class GuardOptions(_Model):
     dense_semantic: float = Field(0.75, ge=0, le=1)  # ... at least this share of the piece claimed by segmenters alone
     dense_frames: tuple[int, int] = (3, 6)  # ... checked against the frames this many back, both
     dense_known: float = Field(0.5, ge=0, le=1)  # ... when both saw at least this share of the piece ...
-    dense_moved_px: float = Field(0.5, ge=0)  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline
+    dense_moved_px: float = Field(0.1, ge=0)  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline (static pieces of 7-Scenes 000-099: 0.022 at the 99th percentile; the tuning kinds' movers mostly above 0.2)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 
