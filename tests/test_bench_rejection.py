@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from tests._bench import bench
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "bench_rejection.py"
 DATA = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -16,12 +18,7 @@ DATA = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data
 
 def _bench():
     """The benchmark script as a module."""
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        import bench_rejection
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
-    return bench_rejection
+    return bench("bench_rejection")
 
 
 def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():

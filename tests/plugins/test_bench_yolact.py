@@ -2,28 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 from semslam.config import SyntheticOptions
 from semslam.sim import SyntheticSequence
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _bench():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    try:
-        import bench_yolact
-    finally:
-        sys.path.remove(str(REPO / "benchmarks"))
-    return bench_yolact
+from tests._bench import bench
 
 
 def test_static_pixels_keep_the_room_and_drop_the_walkers():
     """On a synthetic sequence (true poses, true dynamic masks) the pixels called static are the room's,
     and the walkers' pixels, where their place was seen, are not."""
-    b = _bench()
+    b = bench("bench_yolact")
     seq = SyntheticSequence(SyntheticOptions(seed=3, frames=31, width=160, height=120, people=2))
     frames = [seq.frame(i) for i in range(31)]
     checked = 0
