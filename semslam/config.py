@@ -172,11 +172,15 @@ class GuardOptions(_Model):
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     lookahead: int = Field(0, ge=0, le=30)  # re-decide the first frames once this many later ones are checked (segments whose tracks then move are added); their odometry waits as long. 0: off
     lookahead_frames: int = Field(12, ge=1)  # ... the frames from the run's start that wait for it (chosen on the tuning set); later frames go through at once
-    dense_release: bool = False  # release a masked piece that only a segmenter claims when its depth, moved with the camera motion into earlier frames, meets what they saw (no track needed: plain surfaces)
+    dense_release: bool = (
+        False  # release a masked piece that only a segmenter claims when its depth, moved with the camera motion into earlier frames, meets what they saw (no track needed: plain surfaces)
+    )
     dense_semantic: float = Field(0.75, ge=0, le=1)  # ... at least this share of the piece claimed by segmenters alone
     dense_frames: tuple[int, int] = (3, 6)  # ... checked against the frames this many back, both
     dense_known: float = Field(0.5, ge=0, le=1)  # ... when both saw at least this share of the piece ...
-    dense_moved_px: float = Field(0.1, ge=0)  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline (static pieces of 7-Scenes 000-099: 0.022 at the 99th percentile; the tuning kinds' movers mostly above 0.2)
+    dense_moved_px: float = Field(
+        0.1, ge=0
+    )  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline (static pieces of 7-Scenes 000-099: 0.022 at the 99th percentile; the tuning kinds' movers mostly above 0.2)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

@@ -161,6 +161,8 @@ class MaskGuard:
         self._prev_depth: np.ndarray | None = None
         self._prev_quiet: np.ndarray | None = None  # frames since its pixels last showed motion (tracks off the camera motion, depth seen through)
         self._dense_hist: list[tuple[np.ndarray, np.ndarray]] = []  # (depth, mask-blind pose) of the last frames, newest first (dense_release)
+        self._rays: np.ndarray | None = None  # the pixels' viewing rays at the guard resolution (dense_release) ...
+        self._rays_key: tuple | None = None  # ... for this size and intrinsics
 
     # -- motion (before the detectors) ------------------------------------------------------------
 
@@ -225,7 +227,7 @@ class MaskGuard:
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen, quiet = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros, zeros + QUIET_NEVER)
-        C_raw = C.copy()  # everything carried (quiet counts of the whole last mask)
+        C_raw = C.copy() if o.dense_release else C  # everything carried (the dense check's quiet counts cover the whole last mask)
         # a segment the last frame's mask covered (fill share) that the proposal still covers in
         # part stays dynamic whole: a flat mover's interior, which looks static to the detectors
         # (it lies where the mover's own surface was), does not drop out while its edges are seen
@@ -309,8 +311,8 @@ class MaskGuard:
         # dense release: a masked piece that no track says moves, whose depth meets what the
         # frames dense_frames back saw there (plain surfaces, which hold no track: a chair a
         # segmenter takes for a person)
-        moved_now = np.zeros(P.shape, bool)  # motion evidence of this frame, for the quiet count
         if o.dense_release:
+            moved_now = np.zeros(P.shape, bool)  # motion evidence of this frame, for the quiet count
             dense = self._dense_checks(depth, motion, K)
             if dense and semantic is not None and (dyn_px | keep_px).any():
                 released, moved_now = self._dense_release(dyn_px | keep_px, _down_mask(semantic, size), dense, C_raw, quiet, vi[off], ui[off], r)
@@ -376,10 +378,11 @@ class MaskGuard:
         evidence = final_small & S
         new_hold = np.where(evidence, 0, hold + 1).astype(np.int32)
         new_seen = np.where(evidence, np.minimum(seen + 1, 1000), seen).astype(np.int32)
-        new_quiet = np.where(moved_now, 0, np.where(C_raw, np.minimum(quiet + 1, QUIET_NEVER), QUIET_NEVER)).astype(np.int32)
-        self._remember(final_small, new_hold, depth, new_seen, new_quiet)
+        new_quiet = None
         if o.dense_release:
+            new_quiet = np.where(moved_now, 0, np.where(C_raw, np.minimum(quiet + 1, QUIET_NEVER), QUIET_NEVER)).astype(np.int32)
             self._dense_hist = [(depth, motion.pose.copy()), *self._dense_hist][: max(o.dense_frames)] if motion.ok else []
+        self._remember(final_small, new_hold, depth, new_seen, new_quiet)
         ahead = None
         if o.lookahead > 0:
             open_ = fillable & ~dyn & ~static_ok
@@ -465,7 +468,7 @@ class MaskGuard:
         if not motion.ok:
             return []
         h, w = depth.shape
-        if getattr(self, "_rays_key", None) != (w, h, K.fx, K.fy, K.cx, K.cy):
+        if self._rays_key != (w, h, K.fx, K.fy, K.cx, K.cy):
             v, u = np.mgrid[0:h, 0:w]
             self._rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy], -1).reshape(-1, 2)
             self._rays_key = (w, h, K.fx, K.fy, K.cx, K.cy)
