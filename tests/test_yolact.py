@@ -17,11 +17,11 @@ from semslam_plugins.yolact.model import Yolact, count_parameters
 from semslam_plugins.yolact.render import coco_annotation, write_coco
 from semslam_plugins.yolact.weights import WeightsError, infer_arch, load_weights, save_official, save_weights
 
-SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_small_synth_320.pt"  # the default
+SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_effnet_lite0_320.pt"  # the default
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
-SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.77 on these frames (random weights: 0)
-SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.54
-SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.83
+SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.92 on these frames (the small model 0.77; random weights: 0)
+SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.66 (the small model 0.75)
+SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.73 (the small model 0.76)
 
 
 # -- the official layout ----------------------------------------------------------------------

@@ -8,7 +8,9 @@ spill onto the wall or floor behind). Beside other detectors, people scoring und
 ``confirm_below`` are *candidates* the fuser keeps only where another detector sees motion
 in them, while it trusts that detector (:mod:`semslam_plugins.fusion`, which also judges the
 other instances: a chair that moves is rejected whole). It loads the shipped
-small model trained on semslam's synthetic scenes by default, or any official
+EfficientNet-Lite0 model (ImageNet trunk, trained on semslam's synthetic people over real
+frames and synthetic rooms) by default, the faster small model
+(``weights/yolact_small_synth_320.pt``, synthetic scenes only), any official
 YOLACT checkpoint (``yolact_resnet50_54_800000.pth``, ``yolact_base_54_800000.pth``)
 or a model trained with ``semslam yolact train``.
 
@@ -46,7 +48,7 @@ log = logging.getLogger(__name__)
 __version__ = "0.1.0"
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "yolact_small_synth_320.pt"  # the small model at a 320 input; yolact_small_synth.pt: 256, faster
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "yolact_effnet_lite0_320.pt"  # EfficientNet-Lite0 at a 320 input, trained over real frames too; yolact_small_synth_320.pt: the small model, faster
 
 #: COCO names that have a semslam counterpart under another name
 COCO_TO_SEMSLAM = {"couch": "sofa", "potted plant": "plant", "dining table": "table", "tv": "tv"}
