@@ -106,34 +106,20 @@ def static_pixels(frames: list, i: int, gap: int, abs_m: float = 0.04, rel: floa
     moved into frames ``i - gap`` and ``i + gap``, is not seen through there (a neighbour's reading
     beyond ``z + abs_m + rel * z`` means what stood there left; a nearer one hides the place and says
     nothing). Returns ``static`` and ``known`` (depth in ``i`` and a neighbour that saw the place)."""
+    from semslam.motion import seen_through
+
     f = frames[i]
-    K = f.intrinsics
-    h, w = f.depth.shape
-    v, u = np.mgrid[0:h, 0:w]
-    z = f.depth
-    X = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z, np.ones_like(z)], -1).reshape(-1, 4)
-    static = (z > 0).reshape(-1)
+    static = f.depth > 0
     known = np.zeros_like(static)
     for j in (i - gap, i + gap):
         if not 0 <= j < len(frames):
             continue
         g = frames[j]
-        Y = (np.linalg.inv(g.gt_pose) @ f.gt_pose @ X.T).T
-        zj = Y[:, 2]
-        ok = (z.reshape(-1) > 0) & (zj > 0.1)
-        uj = np.full(len(Y), -1)
-        vj = np.full(len(Y), -1)
-        uj[ok] = np.rint(Y[ok, 0] / zj[ok] * K.fx + K.cx).astype(int)
-        vj[ok] = np.rint(Y[ok, 1] / zj[ok] * K.fy + K.cy).astype(int)
-        ok &= (uj >= 0) & (uj < w) & (vj >= 0) & (vj < h)
-        dj = np.zeros(len(Y))
-        dj[ok] = g.depth[vj[ok], uj[ok]]
-        tol = abs_m + rel * zj
-        ok &= (dj > 0) & (dj > zj - tol)  # nearer in the neighbour: hidden there, no evidence
-        known |= ok
-        static &= ~ok | (dj < zj + tol)  # the neighbour sees through the place: what was there moved
-    known &= (z > 0).reshape(-1)
-    return (static & known).reshape(h, w), known.reshape(h, w)
+        kn, moved = seen_through(f.depth, f.intrinsics, np.linalg.inv(g.gt_pose) @ f.gt_pose, g.depth, abs_m, rel, z_min=0.1)
+        known |= kn
+        static &= ~moved  # the neighbour sees through the place: what was there moved
+    known &= f.depth > 0
+    return static & known, known
 
 
 def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min_score: float = 0.4, static_share: float = 0.8, sheet: str | None = None) -> dict:

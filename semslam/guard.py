@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project
+from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project, seen_through
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
 COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released")
@@ -161,8 +161,6 @@ class MaskGuard:
         self._prev_depth: np.ndarray | None = None
         self._prev_quiet: np.ndarray | None = None  # frames since its pixels last showed motion (tracks off the camera motion, depth seen through)
         self._dense_hist: list[tuple[np.ndarray, np.ndarray]] = []  # (depth, mask-blind pose) of the last frames, newest first (dense_release)
-        self._rays: np.ndarray | None = None  # the pixels' viewing rays at the guard resolution (dense_release) ...
-        self._rays_key: tuple | None = None  # ... for this size and intrinsics
 
     # -- motion (before the detectors) ------------------------------------------------------------
 
@@ -460,37 +458,18 @@ class MaskGuard:
         self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen, self._prev_quiet = mask, hold, depth, seen, quiet
 
     def _dense_checks(self, depth: np.ndarray, motion: CameraMotion, K) -> list[tuple[np.ndarray, np.ndarray]]:
-        """This frame's depth moved into each frame ``dense_frames`` back (the mask-blind poses):
-        per pixel whether that frame saw the place (``known``: its reading is not nearer, which would
-        hide it) and whether it saw through it (``moved``: a reading beyond the point, so what
-        stands there now was elsewhere then)."""
+        """This frame's depth moved into each frame ``dense_frames`` back with the mask-blind poses
+        (:func:`semslam.motion.seen_through`): per pixel whether that frame saw the place
+        (``known``) and whether it saw through it (``moved``)."""
         o = self.opt
         if not motion.ok:
             return []
-        h, w = depth.shape
-        if self._rays_key != (w, h, K.fx, K.fy, K.cx, K.cy):
-            v, u = np.mgrid[0:h, 0:w]
-            self._rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy], -1).reshape(-1, 2)
-            self._rays_key = (w, h, K.fx, K.fy, K.cx, K.cy)
-        z = depth.reshape(-1)
-        X = np.concatenate([self._rays * z[:, None], z[:, None]], 1)
-        has = z > 0
         out = []
         for back in o.dense_frames:
             if back > len(self._dense_hist):
                 return out
             d_old, pose_old = self._dense_hist[back - 1]
-            T = np.linalg.inv(pose_old) @ motion.pose
-            Y = X @ T[:3, :3].T + T[:3, 3]
-            u, v, front = project(Y, K)
-            u, v = np.rint(u), np.rint(v)
-            ok = has & front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-            d = np.zeros(len(z), np.float32)
-            d[ok] = d_old[v[ok].astype(int), u[ok].astype(int)]
-            zy = Y[:, 2]
-            tol = o.inlier_abs_m + o.inlier_rel * zy
-            ok &= (d > 0) & (d > zy - tol)
-            out.append((ok.reshape(h, w), (ok & (d > zy + tol)).reshape(h, w)))
+            out.append(seen_through(depth, K, np.linalg.inv(pose_old) @ motion.pose, d_old, o.inlier_abs_m, o.inlier_rel))
         return out
 
     def _dense_release(self, masked, semantic, dense, carried, quiet, v_off, u_off, radius) -> tuple[np.ndarray, np.ndarray]:

@@ -137,6 +137,27 @@ def project(Y: np.ndarray, K: Intrinsics, z_min: float = 1e-3) -> tuple[np.ndarr
     return K.fx * Y[..., 0] / zs + K.cx, K.fy * Y[..., 1] / zs + K.cy, front
 
 
+def seen_through(depth: np.ndarray, K: Intrinsics, T_old_cur: np.ndarray, old_depth: np.ndarray, abs_m: float, rel: float, z_min: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's depth of this frame moved into an earlier one (``T_old_cur``: this camera's
+    points into that camera's frame) and looked up in its depth ``old_depth`` (same size and
+    intrinsics ``K``; nearest pixel). Returns ``known``: that frame saw the place (a reading not
+    nearer than ``z - abs_m - rel * z``, which would hide it), and ``moved``: it saw through it (a
+    reading beyond ``z + abs_m + rel * z``: what stands there now was elsewhere then)."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    X, has = lift(np.stack([u.ravel(), v.ravel()], 1).astype(np.float64), depth, K, 0.0, np.inf)
+    Y = X @ T_old_cur[:3, :3].T + T_old_cur[:3, 3]
+    uo, vo, front = project(Y, K, z_min)
+    uo, vo = np.rint(uo), np.rint(vo)
+    ok = has & front & (uo >= 0) & (vo >= 0) & (uo < w) & (vo < h)
+    d = np.zeros(len(X), np.float64)
+    d[ok] = old_depth[vo[ok].astype(int), uo[ok].astype(int)]
+    z = Y[:, 2]
+    tol = abs_m + rel * z
+    ok &= (d > 0) & (d > z - tol)
+    return ok.reshape(h, w), (ok & (d > z + tol)).reshape(h, w)
+
+
 def _small_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (depth.shape[1], depth.shape[0]) == size:
         return depth
