@@ -471,7 +471,8 @@ class Pipeline:
         ctx.masks = [m for m in timed("detect", lambda: hook.semslam_detect_dynamic(frame=frame, ctx=ctx)) if m is not None]
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
-        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=_segmenters_only(fused, ctx))) if guard is not None else None
+        # the segmenters' own pixels only for the dense check, the one reader of them
+        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=_segmenters_only(fused, ctx) if guard.opt.dense_release else None)) if guard is not None else None
         return _Front(frame, ctx, timings, fused, decision)
 
     def _back(self, front: _Front, warm_up: bool = False, later: list[_Front] | None = None):
