@@ -270,3 +270,25 @@ def test_same_padding_is_tensorflow_same_in_both_memory_formats(stride, kernel):
             for fmt in (torch.contiguous_format, torch.channels_last):  # inference: own padding / copy
                 assert torch.allclose(conv(x.contiguous(memory_format=fmt)), want, atol=1e-5), (h, w, fmt)
         assert torch.allclose(conv(x), want, atol=1e-5)  # training (autograd) path
+
+
+def test_paste_share_sets_how_many_real_scenes_composite_in_3d(seven_scenes, tmp_path):
+    from typer.testing import CliRunner
+
+    from semslam.apps.cli import app
+    from semslam_plugins.yolact.render import scene_plan
+
+    def modes(share):
+        opts = RenderOptions(backgrounds=(str(seven_scenes),), real_share=1.0, paste_share=share)
+        return [scene_plan(s, opts).mode for s in range(2000, 2100)]
+
+    assert set(modes(0.0)) == {"composite"} and set(modes(1.0)) == {"paste"}
+    assert 0.1 < modes(0.2).count("paste") / 100 < 0.3
+    args = ["yolact", "render", str(tmp_path / "set"), "--scenes", "2", "--frames-per-scene", "1", "--seed", "2000", "--size", "320x240", "--background", str(seven_scenes), "--paste-share", "0"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    coco = _check_coco(tmp_path / "set")
+    assert {im["mode"] for im in coco["images"]} == {"composite"}
+    assert coco["info"]["options"]["paste_share"] == 0.0
+    r = CliRunner().invoke(app, args[:-1] + ["1.5"])
+    assert r.exit_code != 0 and "paste-share" in r.output
