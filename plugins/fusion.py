@@ -25,7 +25,10 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
 * motion pixels outside every judged instance pass through while the motion masks are trusted,
   and only within ``fusion.near_px`` of a dynamic region while they are not; but not those within
   ``fusion.trail_px`` of a dynamic instance that lie behind it (past its depth gate): the
-  background the mover uncovers, where a motion detector fires though nothing there moves.
+  background the mover uncovers, where a motion detector fires though nothing there moves; and
+  only the regions of them that touch the previous frame's (grown by ``fusion.persist_px``): a
+  mover the segmenter does not know stays from frame to frame, a motion detector's speck of noise
+  blinks on and off (the first frame's pass as they are; a new mover joins one frame late).
 
 The motion masks are *trusted* — always by default (``fusion.motion_trust`` 0: the mask guard,
 :mod:`semslam.guard`, checks the fused mask against the camera motion) — or, with
@@ -196,12 +199,27 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
             kept[box] |= region
     still &= ~kept  # where instances overlap (a box in front of a bogus wall-sized one) the partly moving one decides
     outside = motion & ~covered & ~trail
+    if opts.persist_px > 0 and state is not None:
+        prev = state.get("outside")
+        state["outside"] = outside.copy()
+        outside = _touching(outside, _grow(prev, opts.persist_px)) if prev is not None and prev.shape == shape else outside
     if not trusted:
         outside &= _grow(dynamic, opts.near_px)
     fused = dynamic | outside
     # motion on the judged instances: kept on the dynamic ones (their depth-gated rims), dropped on the static ones
     fused |= motion & covered & ~still if opts.instance_veto else motion & covered
     return fused
+
+
+def _touching(m: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """The connected regions of ``m`` (8-neighbours) that share a pixel with ``ref``."""
+    if not m.any():
+        return m
+    n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(labels[m & ref])] = True
+    keep[0] = False
+    return keep[labels]
 
 
 def _behind(trail: np.ndarray, m: np.ndarray, depth: np.ndarray | None, opts) -> None:

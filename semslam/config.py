@@ -133,6 +133,7 @@ class FusionOptions(_Model):
     depth_gate_m: float = Field(0.5, ge=0.0)  # a dynamic instance's pixels farther than this from its median depth are left out (0: off) ...
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     trail_px: int = Field(20, ge=0)  # motion this close (px) outside a dynamic instance and behind it (past its depth gate) is dropped: the background it uncovers (0: off)
+    persist_px: int = Field(4, ge=0)  # motion outside every instance is kept only where a region of it touches the previous frame's, grown by this many pixels: noise blinks, a mover stays (0: off)
 
 
 class GuardOptions(_Model):

@@ -107,6 +107,24 @@ def test_the_background_a_mover_uncovers_is_no_motion():
     assert np.array_equal(run(motion, [inst("person", person)]), motion)  # without depth nothing is known to lie behind
 
 
+def test_motion_outside_instances_must_persist_from_one_frame_to_the_next():
+    # beside a person the segmenter outlines: a mover it does not know (a box sliding 3 px a
+    # frame) and a speck of noise that blinks on for one frame, then another elsewhere
+    person = box(10, 50, 30, 40)
+    crate = lambda k: box(5, 15, 60 + 3 * k, 68 + 3 * k)  # noqa: E731
+    specks = [box(52, 55, 5, 8), box(40, 43, 10, 13), box(52, 55, 5, 8)]
+    state: dict = {}
+    outs = [run(person | crate(k) | specks[k], [inst("person", person)], state=state) for k in range(3)]
+    assert np.array_equal(outs[0], person | crate(0) | specks[0])  # the first frame: nothing to compare with
+    assert np.array_equal(outs[1], person | crate(1))  # the box persists, the new speck does not
+    assert np.array_equal(outs[2], person | crate(2))  # a speck where one was two frames ago is still new
+    state = {}
+    outs = [run(person | crate(k) | specks[k], [inst("person", person)], state=state, persist_px=0) for k in range(2)]
+    assert np.array_equal(outs[1], person | crate(1) | specks[1])  # off
+    far = [run(person | crate(4 * k), [inst("person", person)], state=state, persist_px=2) for k in range(2)]
+    assert np.array_equal(far[1], person)  # moved 12 px: out of reach of 2 px
+
+
 def test_on_the_first_frame_an_unsure_person_stands_on_the_segmenters_word():
     person = box(5, 45, 10, 25)
     unsure = inst("person", person, 0.45)  # over moving_min_score, under confirm_below: a candidate
@@ -175,8 +193,8 @@ def test_noisy_motion_is_no_evidence():
     trusting: dict = {}
     out = run(box(5, 45, 10, 27), [inst("person", person)], state=trusting, trust_min_px=100, motion_trust=0.9)  # the motion is on the mover
     assert trusting["trust"] >= 0.9 and np.array_equal(out, box(5, 45, 10, 27))
-    out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=trusting, trust_min_px=100, motion_trust=0.9)  # a later frame: the chair moves
-    assert np.array_equal(out, chair | box(2, 8, 2, 8))
+    out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=trusting, trust_min_px=100, motion_trust=0.9, persist_px=0)  # a later frame: the chair moves
+    assert np.array_equal(out, chair | box(2, 8, 2, 8))  # (the speck is new: kept only with persist_px 0)
     out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=state, trust_min_px=100, motion_trust=0.9)  # the same, after the noise
     assert not out.any()
 
