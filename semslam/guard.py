@@ -18,7 +18,12 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 * **memory**: the final mask is carried into the next frame with the estimated motion and
   each frame's depth; a carried segment that showed motion evidence in ``hold_min_frames``
   frames stays dynamic until it has shown none for ``release_frames`` frames (a mover that
-  pauses stays masked; a one-frame false alarm is not remembered). A segment masked whole
+  pauses stays masked; a one-frame false alarm is not remembered). A carried piece that the
+  current evidence covers in part (``memory_overlap``) is dropped where what is seen now lies
+  behind the carried surface (``memory_depth``: the mover left, this is its trail) and kept
+  where the surface is still there (a mover the detector lost while it moves on); on a segment
+  that static evidence keeps from being filled whole, the carried pixels join the mask
+  (``memory_out``). A segment masked whole
   stays whole while the proposal covers more than ``continue_cover`` of it and no track on it
   is confirmed static (``continue_fill``);
 * **look-ahead** (``lookahead``, the pipeline's first ``lookahead_frames`` frames): a frame is
@@ -224,7 +229,8 @@ class MaskGuard:
         S = P | _disks(P.shape, vi[off], ui[off], r)
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
-        C, hold, seen, quiet = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros, zeros + QUIET_NEVER)
+        C, hold, seen, quiet, pred = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros, zeros + QUIET_NEVER, None)
+        left = depth > pred * (1.0 + o.memory_depth) if o.memory_depth > 0 and pred is not None else None  # the carried surface is no longer there
         C_raw = C.copy() if o.dense_release else C  # everything carried (the dense check's quiet counts cover the whole last mask)
         # a segment the last frame's mask covered (fill share) that the proposal still covers in
         # part stays dynamic whole: a flat mover's interior, which looks static to the detectors
@@ -237,7 +243,10 @@ class MaskGuard:
             nc, comp = cv2.connectedComponents(C.astype(np.uint8), connectivity=8)
             seen_now = np.bincount(comp[S & C], minlength=nc) >= o.memory_overlap * np.maximum(np.bincount(comp.ravel(), minlength=nc), 1)
             seen_now[0] = False
-            C = C & ~seen_now[comp]
+            gone = seen_now[comp]
+            if left is not None:  # ... where it left: what is seen there now lies behind the carried surface
+                gone &= left
+            C = C & ~gone
         c_cover = np.bincount(labels[C], minlength=nl)
         c_hold = np.bincount(labels[C], weights=hold[C], minlength=nl) / np.maximum(c_cover, 1)
         c_seen = np.bincount(labels[C], weights=seen[C], minlength=nl) / np.maximum(c_cover, 1)
@@ -302,7 +311,8 @@ class MaskGuard:
         # beside static evidence the memory's recent pixels are kept too
         partial = ~structure & ~dyn & ~static_ok & ~fillable & (c_cover > 0)
         partial[0] = False
-        keep_px |= C & (hold < o.release_frames) & (seen >= o.hold_min_frames) & partial[labels]
+        remembered = C & (hold < o.release_frames) & (seen >= o.hold_min_frames) & partial[labels]
+        keep_px |= remembered
         local[0] = False
         keep_px |= S & local[labels]
         dyn_px = dyn[labels] & (labels > 0)
@@ -370,6 +380,8 @@ class MaskGuard:
         full = proposal.shape
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
+        if o.memory_out:
+            mask |= _up_mask(remembered & keep_px & ~P & (True if left is None else ~left), full)
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only
         # extended the claim
@@ -513,24 +525,28 @@ class MaskGuard:
 
     def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The previous final mask moved into this frame (its pixels lifted with the previous
-        depth, moved by the camera motion, projected), and each carried pixel's hold, seen and quiet counts."""
+        depth, moved by the camera motion, projected), each carried pixel's hold, seen and quiet
+        counts, and its depth as carried (0 where nothing is carried)."""
         C = np.zeros(depth.shape, bool)
         hold = np.zeros(depth.shape, np.int32)
         seen = np.zeros(depth.shape, np.int32)
         quiet = np.full(depth.shape, QUIET_NEVER, np.int32)
+        pred = np.zeros(depth.shape, np.float32)
         if self._prev_mask is None or not self._prev_mask.any():
-            return C, hold, seen, quiet
+            return C, hold, seen, quiet, pred
         vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
         if not len(vs):
-            return C, hold, seen, quiet
+            return C, hold, seen, quiet, pred
         X, _ = lift(np.stack([us, vs], 1).astype(np.float64), self._prev_depth, K, 0.0, np.inf)
         Tc = np.linalg.inv(motion.T_prev_cur)
-        u, v, front = project(X @ Tc[:3, :3].T + Tc[:3, 3], K)
+        Xc = X @ Tc[:3, :3].T + Tc[:3, 3]
+        u, v, front = project(Xc, K)
         u, v = np.rint(u), np.rint(v)
         h, w = depth.shape
         ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
         u, v, hv, sv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]], self._prev_seen[vs[ok], us[ok]]
         C[v, u] = True
+        pred[v, u] = Xc[ok, 2]
         hold[v, u] = hv
         seen[v, u] = sv
         if self._prev_quiet is not None:
@@ -541,4 +557,5 @@ class MaskGuard:
         hold[holes] = cv2.dilate(hold.astype(np.float32), k).astype(np.int32)[holes]  # a hole takes a neighbour's count
         seen[holes] = cv2.dilate(seen.astype(np.float32), k).astype(np.int32)[holes]
         quiet[holes] = cv2.erode(quiet.astype(np.float32), k).astype(np.int32)[holes]  # the most recent motion of a neighbour
-        return Cd & valid, hold, seen, quiet
+        pred[holes] = cv2.dilate(pred, k)[holes]
+        return Cd & valid, hold, seen, quiet, pred

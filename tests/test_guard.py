@@ -198,6 +198,34 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
 
 
+def on_a_ledge(frame: Frame, cam_x: float, top: float = 0.4, height: float = 0.15, x: tuple[float, float] = (-0.8, 0.5)) -> Frame:
+    """``frame`` with a static textured ledge at the panel's depth right below it (world y from
+    ``top`` down ``height`` metres, world x within ``x``): depth joins the sliding panel to it."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    X, Y = (u - K.cx) / K.fx * PANEL_Z + cam_x, (v - K.cy) / K.fy * PANEL_Z
+    ledge = (Y >= top) & (Y < top + height) & (X >= x[0]) & (X < x[1])
+    tex = cv2.remap(WALL_TEX, (X * 300 + 512).astype(np.float32), (Y * 300 + 300).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    frame.rgb[ledge] = tex[ledge]
+    frame.depth[ledge] = PANEL_Z
+    return frame
+
+
+def test_the_memory_keeps_a_mover_the_detector_loses_while_it_moves_on():
+    # the panel slides along a static ledge at its own depth (one depth segment, whose ledge holds
+    # static tracks: never filled whole); the detector outlines the panel for 6 frames, then sees
+    # only its leading edge, while the panel's tracks still move
+    frames = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(16))]
+    props = [f.gt_dynamic.copy() if i < 6 else leading_edge(f) for i, f in enumerate(frames)]
+    later = range(8, len(frames))
+    assert np.mean([f1(props[i], frames[i].gt_dynamic) for i in later]) < 0.3
+    kept = _run_guard(frames, props)
+    assert min(f1(kept[i].mask, frames[i].gt_dynamic) for i in later) > 0.7
+    assert not any((kept[i].mask & ~frames[i].gt_dynamic & (frames[i].depth > PANEL_Z + 0.5)).sum() > 0.05 * frames[i].gt_dynamic.sum() for i in later)  # not its trail on the wall
+    for off in ({"memory_out": False}, {"memory_depth": 0.0}):  # either off: the carried mask goes, seen again
+        lost = _run_guard(frames, props, **off)
+        assert max(f1(lost[i].mask, frames[i].gt_dynamic) for i in later) < 0.4, off
+
+
 PLAIN = np.full((1024, 1024, 3), 128, np.uint8)  # a plain grey panel: no corner, no LK track on it
 
 
