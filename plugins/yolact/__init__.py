@@ -61,7 +61,7 @@ class YolactConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    weights: Path | None = None  # weights file; default: the shipped small synthetic model
+    weights: Path | None = None  # weights file; default: the shipped EfficientNet-Lite0 model (DEFAULT_WEIGHTS)
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto = CUDA when available
     score_threshold: float = Field(0.15, ge=0.0, le=1.0)  # keep instances scoring at least this (YOLACT demo default)
     nms_threshold: float = Field(0.5, gt=0.0, le=1.0)  # Fast NMS IoU
