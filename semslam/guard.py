@@ -23,7 +23,8 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   behind the carried surface (``memory_depth``: the mover left, this is its trail) and kept
   where the surface is still there (a mover the detector lost while it moves on); on a segment
   that static evidence keeps from being filled whole, the carried pixels join the mask
-  (``memory_out``). A segment masked whole
+  (``memory_out``); with a segmenter in the run both stay off (they lowered the fused masks'
+  F1 on the evaluation kinds). A segment masked whole
   stays whole while the proposal covers more than ``continue_cover`` of it and no track on it
   is confirmed static (``continue_fill``);
 * **look-ahead** (``lookahead``, the pipeline's first ``lookahead_frames`` frames): a frame is
@@ -175,12 +176,14 @@ class MaskGuard:
 
     # -- the check (after the fuser) --------------------------------------------------------------
 
-    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False, semantic: np.ndarray | None = None) -> GuardDecision:
+    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False, semantic: np.ndarray | None = None, segmented: bool = False) -> GuardDecision:
         """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc).
 
         :param semantic: the proposal's pixels that only a segmenter's class verdict claims (no
             motion detector's mask): the pieces the dense check may release (``dense_release``).
             None: no such pixels.
+        :param segmented: the run has a segmenter (``yolact``): the memory's depth rules
+            (``memory_depth``, ``memory_out``) stay off, as measured (see the option).
         """
         if exact or frame.depth is None or motion is None:
             self._remember(None, None, None, None)
@@ -230,7 +233,7 @@ class MaskGuard:
         # memory: the last frame's mask moved into this frame
         zeros = np.zeros(P.shape, np.int32)
         C, hold, seen, quiet, pred = self._carried(depth, valid, motion, K) if o.memory else (np.zeros_like(P), zeros, zeros, zeros + QUIET_NEVER, None)
-        left = depth > pred * (1.0 + o.memory_depth) if o.memory_depth > 0 and pred is not None else None  # the carried surface is no longer there
+        left = depth > pred * (1.0 + o.memory_depth) if o.memory_depth > 0 and pred is not None and not segmented else None  # the carried surface is no longer there
         C_raw = C.copy() if o.dense_release else C  # everything carried (the dense check's quiet counts cover the whole last mask)
         # a segment the last frame's mask covered (fill share) that the proposal still covers in
         # part stays dynamic whole: a flat mover's interior, which looks static to the detectors
@@ -380,7 +383,7 @@ class MaskGuard:
         full = proposal.shape
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
-        if o.memory_out:
+        if o.memory_out and not segmented:
             mask |= _up_mask(remembered & keep_px & ~P & (True if left is None else ~left), full)
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only

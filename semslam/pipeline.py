@@ -114,6 +114,7 @@ class Pipeline:
         self.writers = [self.registry.create("writer", n, config.component_options(n)) for n in config.writers]
         self.observers = list(observers or [])
         self.guard = self._make_guard()
+        self._segmented = any(callable(getattr(d, "semslam_segment", None)) for d in self.detectors)  # a segmenter in the run (the guard's memory rules differ)
 
     def _make_guard(self) -> MaskGuard | None:
         """The mask guard, unless it is switched off or there is nothing to check: every
@@ -472,7 +473,8 @@ class Pipeline:
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
         # the segmenters' own pixels only for the dense check, the one reader of them
-        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=_segmenters_only(fused, ctx) if guard.opt.dense_release else None)) if guard is not None else None
+        semantic = _segmenters_only(fused, ctx) if guard is not None and guard.opt.dense_release else None
+        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=semantic, segmented=self._segmented)) if guard is not None else None
         return _Front(frame, ctx, timings, fused, decision)
 
     def _back(self, front: _Front, warm_up: bool = False, later: list[_Front] | None = None):

@@ -123,12 +123,12 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
 # -- the guard ----------------------------------------------------------------------------------
 
 
-def _run_guard(frames, proposals, semantic=None, **options):
+def _run_guard(frames, proposals, semantic=None, segmented=False, **options):
     guard = MaskGuard(GuardOptions(**options))
     out = []
     for i, (f, p) in enumerate(zip(frames, proposals)):
         motion = guard.observe(f, f.gt_pose)
-        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i]))
+        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i], segmented=segmented))
     return out
 
 
@@ -221,7 +221,7 @@ def test_the_memory_keeps_a_mover_the_detector_loses_while_it_moves_on():
     kept = _run_guard(frames, props)
     assert min(f1(kept[i].mask, frames[i].gt_dynamic) for i in later) > 0.7
     assert not any((kept[i].mask & ~frames[i].gt_dynamic & (frames[i].depth > PANEL_Z + 0.5)).sum() > 0.05 * frames[i].gt_dynamic.sum() for i in later)  # not its trail on the wall
-    for off in ({"memory_out": False}, {"memory_depth": 0.0}):  # either off: the carried mask goes, seen again
+    for off in ({"memory_out": False}, {"memory_depth": 0.0}, {"segmented": True}):  # either off, or a segmenter in the run: the carried mask goes, seen again
         lost = _run_guard(frames, props, **off)
         assert max(f1(lost[i].mask, frames[i].gt_dynamic) for i in later) < 0.4, off
 
