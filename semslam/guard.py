@@ -384,7 +384,10 @@ class MaskGuard:
         kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
         mask = (proposal & kept_region) | _up_mask(dyn_px, full)
         if o.memory_out and not segmented:
-            mask |= _up_mask(remembered & keep_px & ~P & (True if left is None else ~left), full)
+            shown = remembered & keep_px & ~P  # the memory's pixels beside the proposal, still there
+            if left is not None:
+                shown &= ~left
+            mask |= _up_mask(shown, full)
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only
         # extended the claim
@@ -526,7 +529,7 @@ class MaskGuard:
         ok &= ~moving & (len(dense) == len(o.dense_frames))
         return ok[comp] & masked, evidence | (moved_any & moving[comp])
 
-    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _carried(self, depth, valid, motion: CameraMotion, K) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The previous final mask moved into this frame (its pixels lifted with the previous
         depth, moved by the camera motion, projected), each carried pixel's hold, seen and quiet
         counts, and its depth as carried (0 where nothing is carried)."""
