@@ -184,6 +184,9 @@ class GuardOptions(_Model):
     dense_moved_px: float = Field(
         0.1, ge=0
     )  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline (static pieces of 7-Scenes 000-099: 0.022 at the 99th percentile; the tuning kinds' movers mostly above 0.2)
+    min_piece_px: int = Field(
+        300, ge=0
+    )  # a piece of the mask smaller than this (input px) without a track off the camera motion in it or a segmenter's instance under it is dropped: a speck of noise (0: off)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

@@ -40,6 +40,10 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   its outline. A plain surface holds no track to release it (a chair a segmenter takes for a
   person); a mover is seen through at its leading edge, and one that paused is kept by the
   memory;
+* **specks**: a connected piece of the mask smaller than ``min_piece_px`` (input pixels) that
+  holds no track off the camera motion and no pixel a segmenter's instance claims is dropped:
+  a flicker of colour or depth noise, which costs the odometry little either way but fills the
+  frames without movers with false alarms;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -66,7 +70,7 @@ import numpy as np
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project, seen_through
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
-COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released")
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released", "specks")
 QUIET_NEVER = 1000  # the quiet count of a masked pixel that never showed motion evidence
 
 
@@ -104,10 +108,11 @@ class GuardDecision:
     ahead: _Ahead | None = field(default=None, repr=False)  # with guard.lookahead: what MaskGuard.revise needs
 
 
-def _down_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) -> np.ndarray:
+    """``mask`` at ``size``: a pixel is set where enough of its area is (``any_px``: any of it)."""
     if (mask.shape[1], mask.shape[0]) == size:
         return mask.copy()
-    return cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= 96
+    return cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
 
 
 def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -131,6 +136,20 @@ def _disks(shape: tuple[int, int], vi: np.ndarray, ui: np.ndarray, r: int) -> np
         E[vi, ui] = 1
         E = cv2.dilate(E, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
     return E > 0
+
+
+def _specks(mask: np.ndarray, min_px: float, v_off: np.ndarray, u_off: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
+    """The connected pieces (8-neighbours) of ``mask`` smaller than ``min_px`` pixels that hold
+    no track off the camera motion (at ``v_off``, ``u_off``) and no pixel of ``semantic``."""
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    small = stats[:, cv2.CC_STAT_AREA] < min_px
+    small[0] = False
+    if len(v_off):
+        small[comp[v_off, u_off]] = False
+    if semantic is not None:
+        small[np.unique(comp[semantic & mask])] = False
+    small[0] = False
+    return small[comp] if small.any() else np.zeros(mask.shape, bool)
 
 
 def depth_segments(depth: np.ndarray, valid: np.ndarray, step_abs: float, step_rel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -180,8 +199,8 @@ class MaskGuard:
         """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc).
 
         :param semantic: the proposal's pixels that only a segmenter's class verdict claims (no
-            motion detector's mask): the pieces the dense check may release (``dense_release``).
-            None: no such pixels.
+            motion detector's mask): the pieces the dense check may release (``dense_release``)
+            and the speck rule leaves alone (``min_piece_px``). None: no such pixels.
         :param segmented: the run has a segmenter (``yolact``): the memory's depth rules
             (``memory_depth``, ``memory_out``) stay off, as measured (see the option).
         """
@@ -376,6 +395,14 @@ class MaskGuard:
                     dyn_px = dyn[labels] & (labels > 0)
                     loss = float((dyn_px[vi, ui] & on).sum()) / max(total_on, 1)
                 share = static_share()
+        # specks: a small piece of the mask that no track off the camera motion and no
+        # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
+        if o.min_piece_px > 0 and (dyn_px | keep_px).any():
+            dropped = _specks(dyn_px | keep_px, o.min_piece_px * P.size / proposal.size, vi[off], ui[off], None if semantic is None else _down_mask(semantic, size, any_px=True))
+            if dropped.any():
+                counts["specks"] += int(cv2.connectedComponents(dropped.astype(np.uint8), connectivity=8)[0] - 1)
+                keep_px &= ~dropped
+                dyn_px &= ~dropped
         counts["filled"] = int((dyn & active).sum())
         counts["held"] = int((dyn & held).sum())
         # the full-size mask: the proposal where it is kept, whole dynamic segments added

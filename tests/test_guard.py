@@ -261,6 +261,33 @@ def test_the_dense_check_keeps_a_plain_mover_and_a_mover_that_paused():
     assert sum(x.counts["dense_released"] >= 1 for x in late) >= 4
 
 
+def test_specks_no_evidence_vouches_for_are_dropped():
+    """A proposal of the sliding panel plus flickering specks of 8 x 8 px on the static wall
+    (a colour detector's noise): the specks go (``min_piece_px``), the panel stays, and a speck
+    that a segmenter's instance claims stays (an object-level claim, not noise)."""
+    frames = sequence(10)
+    rng = np.random.default_rng(3)
+    specks, claimed = [], []
+    for f in frames:
+        s = np.zeros_like(f.gt_dynamic)
+        for _ in range(3):
+            y, x = int(rng.integers(10, H - 20)), int(rng.integers(200, W - 20))  # right of the panel, on the wall
+            s[y : y + 8, x : x + 8] = True
+        c = np.zeros_like(s)
+        c[200:208, 20:28] = True  # another piece of the wall, at the bottom left
+        specks.append(s & ~f.gt_dynamic)
+        claimed.append(c & ~f.gt_dynamic)
+    props = [f.gt_dynamic | s | c for f, s, c in zip(frames, specks, claimed)]
+    semantic = [f.gt_dynamic | c for f, c in zip(frames, claimed)]
+    on = _run_guard(frames, props, semantic=semantic)
+    off = _run_guard(frames, props, semantic=semantic, min_piece_px=0)
+    for f, s, c, a, b in zip(frames[2:], specks[2:], claimed[2:], on[2:], off[2:]):
+        assert not (a.mask & s).any() and (b.mask & s).sum() >= 0.9 * s.sum()
+        assert (a.mask & c).sum() == c.sum()
+        assert f1(a.mask & f.gt_dynamic, f.gt_dynamic) > 0.95
+    assert sum(d.counts["specks"] for d in on) >= 3 * 8 and sum(d.counts["specks"] for d in off) == 0
+
+
 def test_a_mask_over_the_static_scene_is_released():
     # a detector that marks the whole wall (a ghost of the background model, say) and nothing else
     frames = sequence(10)
