@@ -19,9 +19,9 @@ from semslam_plugins.yolact.weights import WeightsError, infer_arch, load_weight
 
 SHIPPED = Path(__file__).resolve().parents[1] / "plugins" / "yolact" / "weights" / "yolact_effnet_lite0_320.pt"  # the default
 #: measured on frames of seeds the shipped model never saw (see plugins/yolact/weights/README.md); floor well below
-SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.85 on these frames (9 people) (the small model 0.77; random weights: 0)
-SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.65 (the small model 0.75)
-SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.73 (the small model 0.76)
+SHIPPED_PERSON_AP50_FLOOR = 0.6  # measured 0.86 on these frames (9 people) (the small model 0.77; random weights: 0)
+SHIPPED_BOX_AP50_FLOOR = 0.35  # all classes; measured 0.63 (the small model 0.75)
+SHIPPED_MOVING_IOU_FLOOR = 0.5  # moving mask vs ground-truth people, measured 0.74 (the small model 0.76)
 
 
 # -- the official layout ----------------------------------------------------------------------
