@@ -138,18 +138,19 @@ def _disks(shape: tuple[int, int], vi: np.ndarray, ui: np.ndarray, r: int) -> np
     return E > 0
 
 
-def _specks(mask: np.ndarray, min_px: float, v_off: np.ndarray, u_off: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
+def _specks(mask: np.ndarray, min_px: float, v_off: np.ndarray, u_off: np.ndarray, semantic: np.ndarray | None) -> tuple[np.ndarray, int]:
     """The connected pieces (8-neighbours) of ``mask`` smaller than ``min_px`` pixels that hold
-    no track off the camera motion (at ``v_off``, ``u_off``) and no pixel of ``semantic``."""
-    n, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    no track off the camera motion (at ``v_off``, ``u_off``) and no pixel of ``semantic``, and
+    how many they are."""
+    _, comp, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] < min_px
-    small[0] = False
     if len(v_off):
         small[comp[v_off, u_off]] = False
     if semantic is not None:
         small[np.unique(comp[semantic & mask])] = False
-    small[0] = False
-    return small[comp] if small.any() else np.zeros(mask.shape, bool)
+    small[0] = False  # the background
+    n = int(small.sum())
+    return (small[comp] if n else np.zeros(mask.shape, bool)), n
 
 
 def depth_segments(depth: np.ndarray, valid: np.ndarray, step_abs: float, step_rel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -398,9 +399,9 @@ class MaskGuard:
         # specks: a small piece of the mask that no track off the camera motion and no
         # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
         if o.min_piece_px > 0 and (dyn_px | keep_px).any():
-            dropped = _specks(dyn_px | keep_px, o.min_piece_px * P.size / proposal.size, vi[off], ui[off], None if semantic is None else _down_mask(semantic, size, any_px=True))
-            if dropped.any():
-                counts["specks"] += int(cv2.connectedComponents(dropped.astype(np.uint8), connectivity=8)[0] - 1)
+            dropped, n_specks = _specks(dyn_px | keep_px, o.min_piece_px * P.size / proposal.size, vi[off], ui[off], None if semantic is None else _down_mask(semantic, size, any_px=True))
+            if n_specks:
+                counts["specks"] += n_specks
                 keep_px &= ~dropped
                 dyn_px &= ~dropped
         counts["filled"] = int((dyn & active).sum())
