@@ -43,7 +43,8 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 * **specks**: a connected piece of the mask smaller than ``min_piece_px`` (input pixels) that
   holds no track off the camera motion and no pixel a segmenter's instance claims is dropped:
   a flicker of colour or depth noise, which costs the odometry little either way but fills the
-  frames without movers with false alarms;
+  frames without movers with false alarms. With a segmenter in the run, whose instances vouch
+  for the movers it knows, the limit is ``min_piece_px_segmented`` instead;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -203,7 +204,8 @@ class MaskGuard:
             motion detector's mask): the pieces the dense check may release (``dense_release``)
             and the speck rule leaves alone (``min_piece_px``). None: no such pixels.
         :param segmented: the run has a segmenter (``yolact``): the memory's depth rules
-            (``memory_depth``, ``memory_out``) stay off, as measured (see the option).
+            (``memory_depth``, ``memory_out``) stay off, as measured (see the option), and a
+            piece no instance or moving track vouches for must reach ``min_piece_px_segmented``.
         """
         if exact or frame.depth is None or motion is None:
             self._remember(None, None, None, None)
@@ -398,8 +400,10 @@ class MaskGuard:
                 share = static_share()
         # specks: a small piece of the mask that no track off the camera motion and no
         # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
-        if o.min_piece_px > 0 and (dyn_px | keep_px).any():
-            dropped, n_specks = _specks(dyn_px | keep_px, o.min_piece_px * P.size / proposal.size, vi[off], ui[off], None if semantic is None else _down_mask(semantic, size, any_px=True))
+        min_piece = o.min_piece_px_segmented if segmented else o.min_piece_px
+        if min_piece > 0 and (dyn_px | keep_px).any():
+            vouched = None if semantic is None else _down_mask(semantic, size, any_px=True)
+            dropped, n_specks = _specks(dyn_px | keep_px, min_piece * P.size / proposal.size, vi[off], ui[off], vouched)
             if n_specks:
                 counts["specks"] += n_specks
                 keep_px &= ~dropped

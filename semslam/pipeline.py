@@ -473,7 +473,7 @@ class Pipeline:
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
         # the segmenters' own pixels only for the dense check, the one reader of them
-        semantic = _segmenters_only(fused, ctx) if guard is not None and (guard.opt.dense_release or guard.opt.min_piece_px > 0) else None
+        semantic = _segmenters_only(fused, ctx) if guard is not None and (guard.opt.dense_release or guard.opt.min_piece_px > 0 or guard.opt.min_piece_px_segmented > 0) else None
         decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=semantic, segmented=self._segmented)) if guard is not None else None
         return _Front(frame, ctx, timings, fused, decision)
 

@@ -288,6 +288,26 @@ def test_specks_no_evidence_vouches_for_are_dropped():
     assert sum(d.counts["specks"] for d in on) >= 3 * 8 and sum(d.counts["specks"] for d in off) == 0
 
 
+def test_with_a_segmenter_in_the_run_a_motion_piece_needs_more_to_stand():
+    """A 20 x 20 px piece on the static wall (400 px) that only a motion detector claims stays
+    in a run without a segmenter (over ``min_piece_px``) and goes in one with a segmenter
+    (under ``min_piece_px_segmented``), whose instances vouch for the movers it knows; the
+    same piece claimed by the segmenter stays."""
+    frames = sequence(8)
+    piece = np.zeros((H, W), bool)
+    piece[30:50, 250:270] = True
+    props = [f.gt_dynamic | piece for f in frames]
+    semantic = [f.gt_dynamic for f in frames]
+    alone = _run_guard(frames, props, semantic=semantic)
+    with_seg = _run_guard(frames, props, semantic=semantic, segmented=True)
+    claimed = _run_guard(frames, props, semantic=props, segmented=True)
+    for a, b, c, f in zip(alone[2:], with_seg[2:], claimed[2:], frames[2:]):
+        assert (a.mask & piece).sum() >= 0.9 * piece.sum()
+        assert not (b.mask & piece).any() and b.counts["specks"] >= 1
+        assert (c.mask & piece).sum() >= 0.9 * piece.sum()
+        assert f1(b.mask & f.gt_dynamic, f.gt_dynamic) > 0.95
+
+
 def test_a_mask_over_the_static_scene_is_released():
     # a detector that marks the whole wall (a ghost of the background model, say) and nothing else
     frames = sequence(10)
