@@ -123,12 +123,12 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
 # -- the guard ----------------------------------------------------------------------------------
 
 
-def _run_guard(frames, proposals, semantic=None, segmented=False, **options):
+def _run_guard(frames, proposals, semantic=None, segmented=False, vouched=None, **options):
     guard = MaskGuard(GuardOptions(**options))
     out = []
     for i, (f, p) in enumerate(zip(frames, proposals)):
         motion = guard.observe(f, f.gt_pose)
-        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i], segmented=segmented))
+        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i], segmented=segmented, vouched=None if vouched is None else vouched[i]))
     return out
 
 
@@ -262,25 +262,26 @@ def test_the_dense_check_keeps_a_plain_mover_and_a_mover_that_paused():
 
 
 def test_specks_no_evidence_vouches_for_are_dropped():
-    """A proposal of the sliding panel plus flickering specks of 8 x 8 px on the static wall
-    (a colour detector's noise): the specks go (``min_piece_px``), the panel stays, and a speck
-    that a segmenter's instance claims stays (an object-level claim, not noise)."""
+    """A proposal of the sliding panel plus flickering specks of 6 x 6 px on the static wall
+    of these 320 x 240 frames (a colour detector's noise; ``min_piece_px`` scales to 75 px):
+    the specks go, the panel stays, and a speck that a segmenter's instance claims stays (an
+    object-level claim, not noise)."""
     frames = sequence(10)
     rng = np.random.default_rng(3)
     specks, claimed = [], []
     for f in frames:
         s = np.zeros_like(f.gt_dynamic)
-        for _ in range(3):
-            y, x = int(rng.integers(10, H - 20)), int(rng.integers(200, W - 20))  # right of the panel, on the wall
-            s[y : y + 8, x : x + 8] = True
+        for x0 in (200, 240, 280):  # right of the panel, on the wall, apart from each other
+            y, x = int(rng.integers(10, H - 20)), x0 + int(rng.integers(0, 22))
+            s[y : y + 6, x : x + 6] = True
         c = np.zeros_like(s)
         c[200:208, 20:28] = True  # another piece of the wall, at the bottom left
         specks.append(s & ~f.gt_dynamic)
         claimed.append(c & ~f.gt_dynamic)
     props = [f.gt_dynamic | s | c for f, s, c in zip(frames, specks, claimed)]
     semantic = [f.gt_dynamic | c for f, c in zip(frames, claimed)]
-    on = _run_guard(frames, props, semantic=semantic)
-    off = _run_guard(frames, props, semantic=semantic, min_piece_px=0)
+    on = _run_guard(frames, props, vouched=semantic)
+    off = _run_guard(frames, props, vouched=semantic, min_piece_px=0)
     for f, s, c, a, b in zip(frames[2:], specks[2:], claimed[2:], on[2:], off[2:]):
         assert not (a.mask & s).any() and (b.mask & s).sum() >= 0.9 * s.sum()
         assert (a.mask & c).sum() == c.sum()
@@ -289,18 +290,19 @@ def test_specks_no_evidence_vouches_for_are_dropped():
 
 
 def test_with_a_segmenter_in_the_run_a_motion_piece_needs_more_to_stand():
-    """A 20 x 20 px piece on the static wall (400 px) that only a motion detector claims stays
-    in a run without a segmenter (over ``min_piece_px``) and goes in one with a segmenter
-    (under ``min_piece_px_segmented``), whose instances vouch for the movers it knows; the
-    same piece claimed by the segmenter stays."""
+    """A 16 x 16 px piece on the static wall of these 320 x 240 frames (256 px; the limits,
+    given for 640 x 480, scale to 75 and 375 px) that only a motion detector claims stays in a
+    run without a segmenter (over ``min_piece_px``) and goes in one with a segmenter (under
+    ``min_piece_px_segmented``), whose instances vouch for the movers it knows; the same piece
+    claimed by the segmenter stays."""
     frames = sequence(8)
     piece = np.zeros((H, W), bool)
-    piece[30:50, 250:270] = True
+    piece[30:46, 250:266] = True
     props = [f.gt_dynamic | piece for f in frames]
-    semantic = [f.gt_dynamic for f in frames]
-    alone = _run_guard(frames, props, semantic=semantic)
-    with_seg = _run_guard(frames, props, semantic=semantic, segmented=True)
-    claimed = _run_guard(frames, props, semantic=props, segmented=True)
+    claims = [f.gt_dynamic for f in frames]
+    alone = _run_guard(frames, props, vouched=claims)
+    with_seg = _run_guard(frames, props, vouched=claims, segmented=True)
+    claimed = _run_guard(frames, props, vouched=props, segmented=True)
     for a, b, c, f in zip(alone[2:], with_seg[2:], claimed[2:], frames[2:]):
         assert (a.mask & piece).sum() >= 0.9 * piece.sum()
         assert not (b.mask & piece).any() and b.counts["specks"] >= 1
