@@ -186,7 +186,7 @@ class GuardOptions(_Model):
     )  # ... and saw through it (what stood there left) on at most this many pixels per pixel of its outline (static pieces of 7-Scenes 000-099: 0.022 at the 99th percentile; the tuning kinds' movers mostly above 0.2)
     min_piece_px: int = Field(
         300, ge=0
-    )  # a piece of the mask smaller than this (px of a 640 x 480 frame, scaled with the input's area) without a track off the camera motion in it or a segmenter's instance under it is dropped: a speck of noise (0: off)
+    )  # a piece of the mask smaller than this (px of a 640 x 480 frame, scaled with the input's area) without a track off the camera motion in it or a pixel only a segmenter claims is dropped: a speck of noise (0: off)
     min_piece_px_segmented: int = Field(1500, ge=0)  # ... instead, with a segmenter in the run (its instances vouch for the movers it knows; chosen on the tuning set; 0: off)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks

@@ -42,7 +42,7 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   memory;
 * **specks**: a connected piece of the mask smaller than ``min_piece_px`` (pixels of a 640 x
   480 frame, scaled with the input's area) that
-  holds no track off the camera motion and no pixel a segmenter's instance claims is dropped:
+  holds no track off the camera motion and no pixel that only a segmenter claims is dropped:
   a flicker of colour or depth noise, which costs the odometry little either way but fills the
   frames without movers with false alarms. With a segmenter in the run, whose instances vouch
   for the movers it knows, the limit is ``min_piece_px_segmented`` instead;
@@ -199,16 +199,12 @@ class MaskGuard:
 
     # -- the check (after the fuser) --------------------------------------------------------------
 
-    def check(
-        self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False, semantic: np.ndarray | None = None, segmented: bool = False, vouched: np.ndarray | None = None
-    ) -> GuardDecision:
+    def check(self, frame, proposal: np.ndarray, motion: CameraMotion | None, exact: bool = False, semantic: np.ndarray | None = None, segmented: bool = False) -> GuardDecision:
         """The mask the odometry gets: ``proposal`` with its claims checked (see the module doc).
 
         :param semantic: the proposal's pixels that only a segmenter's class verdict claims (no
-            motion detector's mask): the pieces the dense check may release (``dense_release``).
-            None: no such pixels.
-        :param vouched: the proposal's pixels a segmenter's verdict claims: the speck rule
-            (``min_piece_px``) leaves the pieces holding them alone. None: no such pixels.
+            motion detector's mask): the pieces the dense check may release (``dense_release``)
+            and the speck rule leaves alone (``min_piece_px``). None: no such pixels.
         :param segmented: the run has a segmenter (``yolact``): the memory's depth rules
             (``memory_depth``, ``memory_out``) stay off, as measured (see the option), and a
             piece no instance or moving track vouches for must reach ``min_piece_px_segmented``.
@@ -408,7 +404,7 @@ class MaskGuard:
         # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
         min_piece = (o.min_piece_px_segmented if segmented else o.min_piece_px) * proposal.size / SPECK_AREA  # the limits are set for 640 x 480
         if min_piece > 0 and (dyn_px | keep_px).any():
-            claims = None if vouched is None else _down_mask(vouched, size, any_px=True)
+            claims = None if semantic is None else _down_mask(semantic, size, any_px=True)
             dropped, n_specks = _specks(dyn_px | keep_px, min_piece * P.size / proposal.size, vi[off], ui[off], claims)
             if n_specks:
                 counts["specks"] += n_specks

@@ -472,10 +472,9 @@ class Pipeline:
         ctx.masks = [m for m in timed("detect", lambda: hook.semslam_detect_dynamic(frame=frame, ctx=ctx)) if m is not None]
         fused = timed("fuse", lambda: hook.semslam_fuse_masks(frame=frame, masks=ctx.masks, ctx=ctx))
         fused = _checked(fused, lambda v: check_mask(v, frame.shape, "fused mask"), "semslam_fuse_masks", name, "no fuser returned a mask")
-        # the segmenters' own pixels only for the dense check, the one reader of them
-        semantic = _segmenters_only(fused, ctx) if guard is not None and guard.opt.dense_release else None
-        vouched = _segmenters_claims(fused, ctx) if guard is not None else None
-        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=semantic, segmented=self._segmented, vouched=vouched)) if guard is not None else None
+        # the pixels only segmenters claim: the dense check's to test, the speck rule's to leave alone
+        semantic = _segmenters_only(fused, ctx) if guard is not None else None
+        decision = timed("guard", lambda: guard.check(frame, fused, ctx.motion, semantic=semantic, segmented=self._segmented)) if guard is not None else None
         return _Front(frame, ctx, timings, fused, decision)
 
     def _back(self, front: _Front, warm_up: bool = False, later: list[_Front] | None = None):
@@ -716,24 +715,10 @@ def _mask_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     return out
 
 
-def _segmenters_claims(fused: np.ndarray, ctx: FrameContext) -> np.ndarray | None:
-    """The fused mask's pixels that a segmenter's verdict claims (whether or not a motion
-    detector claims them too): the guard's speck rule leaves the pieces holding them alone.
-    None in a run without a segmenter's instances."""
-    seg = {i.source for i in ctx.instances if i.source}
-    claims = [m.mask for m in ctx.masks if m.detector in seg]
-    if not claims:
-        return None
-    out = np.zeros(fused.shape, bool)
-    for c in claims:
-        out |= c
-    return out & fused
-
-
 def _segmenters_only(fused: np.ndarray, ctx: FrameContext) -> np.ndarray | None:
     """The fused mask's pixels that only segmenters claim (no motion detector's mask holds
-    them): class verdicts, which the guard's dense check may test against the depth. None in a
-    run without a segmenter's instances."""
+    them): class verdicts, which the guard's dense check may test against the depth and its
+    speck rule leaves alone. None in a run without a segmenter's instances."""
     seg = {i.source for i in ctx.instances if i.source}
     if not seg:
         return None

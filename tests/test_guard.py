@@ -123,12 +123,12 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
 # -- the guard ----------------------------------------------------------------------------------
 
 
-def _run_guard(frames, proposals, semantic=None, segmented=False, vouched=None, **options):
+def _run_guard(frames, proposals, semantic=None, segmented=False, **options):
     guard = MaskGuard(GuardOptions(**options))
     out = []
     for i, (f, p) in enumerate(zip(frames, proposals)):
         motion = guard.observe(f, f.gt_pose)
-        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i], segmented=segmented, vouched=None if vouched is None else vouched[i]))
+        out.append(guard.check(f, p, motion, semantic=None if semantic is None else semantic[i], segmented=segmented))
     return out
 
 
@@ -280,8 +280,8 @@ def test_specks_no_evidence_vouches_for_are_dropped():
         claimed.append(c & ~f.gt_dynamic)
     props = [f.gt_dynamic | s | c for f, s, c in zip(frames, specks, claimed)]
     semantic = [f.gt_dynamic | c for f, c in zip(frames, claimed)]
-    on = _run_guard(frames, props, vouched=semantic)
-    off = _run_guard(frames, props, vouched=semantic, min_piece_px=0)
+    on = _run_guard(frames, props, semantic=semantic)
+    off = _run_guard(frames, props, semantic=semantic, min_piece_px=0)
     for f, s, c, a, b in zip(frames[2:], specks[2:], claimed[2:], on[2:], off[2:]):
         assert not (a.mask & s).any() and (b.mask & s).sum() >= 0.9 * s.sum()
         assert (a.mask & c).sum() == c.sum()
@@ -300,9 +300,9 @@ def test_with_a_segmenter_in_the_run_a_motion_piece_needs_more_to_stand():
     piece[30:46, 250:266] = True
     props = [f.gt_dynamic | piece for f in frames]
     claims = [f.gt_dynamic for f in frames]
-    alone = _run_guard(frames, props, vouched=claims)
-    with_seg = _run_guard(frames, props, vouched=claims, segmented=True)
-    claimed = _run_guard(frames, props, vouched=props, segmented=True)
+    alone = _run_guard(frames, props, semantic=claims)
+    with_seg = _run_guard(frames, props, semantic=claims, segmented=True)
+    claimed = _run_guard(frames, props, semantic=props, segmented=True)
     for a, b, c, f in zip(alone[2:], with_seg[2:], claimed[2:], frames[2:]):
         assert (a.mask & piece).sum() >= 0.9 * piece.sum()
         assert not (b.mask & piece).any() and b.counts["specks"] >= 1
