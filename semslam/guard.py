@@ -41,10 +41,9 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   person); a mover is seen through at its leading edge, and one that paused is kept by the
   memory;
 * **specks**: a connected piece of the mask smaller than ``min_piece_px`` (pixels of a 640 x
-  480 frame, scaled with the input's area) that
-  holds no track off the camera motion and no pixel that only a segmenter claims is dropped:
-  a flicker of colour or depth noise, which costs the odometry little either way but fills the
-  frames without movers with false alarms. With a segmenter in the run, whose instances vouch
+  480 frame, scaled with the input's area) that holds no track off the camera motion and no
+  pixel that only a segmenter claims is dropped: a flicker of colour or depth noise, which
+  costs the odometry little either way but fills the frames without movers with false alarms. With a segmenter in the run, whose instances vouch
   for the movers it knows, the limit is ``min_piece_px_segmented`` instead;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
@@ -402,10 +401,10 @@ class MaskGuard:
                 share = static_share()
         # specks: a small piece of the mask that no track off the camera motion and no
         # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
-        min_piece = (o.min_piece_px_segmented if segmented else o.min_piece_px) * proposal.size / SPECK_AREA  # the limits are set for 640 x 480
+        min_piece = (o.min_piece_px_segmented if segmented else o.min_piece_px) * P.size / SPECK_AREA  # guard px (the limits are set for 640 x 480)
         if min_piece > 0 and (dyn_px | keep_px).any():
             claims = None if semantic is None else _down_mask(semantic, size, any_px=True)
-            dropped, n_specks = _specks(dyn_px | keep_px, min_piece * P.size / proposal.size, vi[off], ui[off], claims)
+            dropped, n_specks = _specks(dyn_px | keep_px, min_piece, vi[off], ui[off], claims)
             if n_specks:
                 counts["specks"] += n_specks
                 keep_px &= ~dropped
