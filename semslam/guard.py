@@ -43,8 +43,9 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 * **specks**: a connected piece of the mask smaller than ``min_piece_px`` (pixels of a 640 x
   480 frame, scaled with the input's area) that holds no track off the camera motion and no
   pixel that only a segmenter claims is dropped: a flicker of colour or depth noise, which
-  costs the odometry little either way but fills the frames without movers with false alarms. With a segmenter in the run, whose instances vouch
-  for the movers it knows, the limit is ``min_piece_px_segmented`` instead;
+  costs the odometry little either way but fills the frames without movers with false alarms.
+  With a segmenter in the run, whose instances vouch for the movers it knows, the limit is
+  ``min_piece_px_segmented`` instead;
 * **floor**: when the mask would leave less than ``static_floor`` of the frame's valid depth,
   the segments with the weakest evidence are released until it does not (a mask must not
   starve the odometry);
@@ -399,8 +400,8 @@ class MaskGuard:
                     dyn_px = dyn[labels] & (labels > 0)
                     loss = float((dyn_px[vi, ui] & on).sum()) / max(total_on, 1)
                 share = static_share()
-        # specks: a small piece of the mask that no track off the camera motion and no
-        # segmenter's instance vouches for is noise (a colour or depth flicker), not a mover
+        # specks: a small piece of the mask that no track off the camera motion and no pixel
+        # only a segmenter claims vouches for is noise (a colour or depth flicker), not a mover
         min_piece = (o.min_piece_px_segmented if segmented else o.min_piece_px) * P.size / SPECK_AREA  # guard px (the limits are set for 640 x 480)
         if min_piece > 0 and (dyn_px | keep_px).any():
             claims = None if semantic is None else _down_mask(semantic, size, any_px=True)
