@@ -84,10 +84,13 @@ def default_odometry() -> str:
     return DEFAULT_ODOMETRY + (",orbslam3" if have else "")
 
 
-def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: tuple[int, int]) -> list[tuple[str, str, dict]]:
+def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: tuple[int, int], draw: int = 0) -> list[tuple[str, str, dict]]:
     """(kind, sequence label, ``synthetic`` options) of every sequence of the set.
 
     Each (kind, background) pair has its own seed, the same whichever kinds and backgrounds are run.
+    ``draw`` k > 0 gives every pair the seed ``k`` blocks of the set's pairs further on (new rooms,
+    new movers' looks, sizes and paths over the same real frames), from the set's own seeds (a
+    seed outside them is refused).
     """
     out = []
     full = SETS[bset.name]
@@ -95,9 +98,10 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
         return [(kind, bg, {"folder": str(data / bg)}) for kind in kinds for bg in bset.backgrounds]
     for kind in kinds:
         for bg in bset.backgrounds:
-            seed = bset.seed + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(bg)
+            block = len(full.kinds) * len(full.backgrounds)
+            seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(bg)
             if seed not in bset.seeds:
-                raise SystemExit(f"seed {seed} is outside the {bset.name} seeds")
+                raise SystemExit(f"seed {seed} is outside the {bset.name} seeds ({bset.seeds.start}-{bset.seeds.stop - 1}): --draw {draw} is too large")
             opts: dict = {"movers": [kind], "seed": seed, "frames": frames}
             if bg == "synthetic":
                 opts.update(width=size[0], height=size[1])
@@ -137,7 +141,7 @@ def run_set(bset: BenchSet, kinds: list[str], det_sets: list[str], odometry: lis
 
     rows: list[list[str]] = []
     flagged = cells = 0
-    seqs = sequences(bset, kinds, a.data, a.frames, a.size)
+    seqs = sequences(bset, kinds, a.data, a.frames, a.size, a.draw)
     for k, (kind, label, opts) in enumerate(seqs):
         tag = f"{kind}@{label}"
         print(f"# {bset.name} {tag} ({k + 1}/{len(seqs)}): {len(det_sets)} detector sets × {len(odometry)} backends × {a.repeat} runs", file=sys.stderr, flush=True)
@@ -223,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--detectors", default=DEFAULT_DETECTORS, help=f"detector sets, comma separated (default {DEFAULT_DETECTORS})")
     ap.add_argument("--odometry", default=None, help=f"backends, comma separated (default {DEFAULT_ODOMETRY}, and orbslam3 when installed)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per combination (default 1)")
+    ap.add_argument("--draw", type=int, default=0, help="another draw of the set's sequences: each (kind, background) pair takes the seed this many blocks on (default 0; tuning has 8 draws, 0-7)")
     ap.add_argument("--backgrounds", default=None, help="only these backgrounds of the set, comma separated (synthetic, 7scenes_100-199, ...)")
     ap.add_argument("--size", type=parse_size, default=(640, 480), help="synthetic rooms' image size WxH (default 640x480)")
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding the real static backgrounds")
@@ -260,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
         if skipped:
             print(f"# {name}: {', '.join(skipped)} not in this set (evaluation only)", file=sys.stderr)
         rows, flagged, cells = run_set(bset, kinds, det_sets, odometry, a)
-        print(f"## {name} set: {', '.join(bset.backgrounds)}; {a.frames} frames; ATE RMSE (m) median of {a.repeat} run(s)\n")
+        drawn = f", draw {a.draw}" if a.draw else ""
+        print(f"## {name} set{drawn}: {', '.join(bset.backgrounds)}; {a.frames} frames; ATE RMSE (m) median of {a.repeat} run(s)\n")
         print(markdown_table(rows, header))
         print(f"\n{flagged} of {cells} cells flagged (!): ATE worse than {NONE_FACTOR}×none + {NONE_SLACK_M * 1000:g} mm, or orbslam3 worse than {ORB_ORACLE_FACTOR}×oracle; * evaluation-only kind\n")
     return 0

@@ -32,6 +32,11 @@ def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
     assert not set(tune.seeds) & set(ev.seeds)
     seqs = b.sequences(ev, list(ev.kinds), DATA, 8, (64, 48))
     assert len({o["seed"] for _, _, o in seqs}) == len(seqs) and all(o["seed"] in ev.seeds for _, _, o in seqs)
+    drawn = b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48), draw=7)
+    firsts = {o["seed"] for _, _, o in b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48))}
+    assert all(o["seed"] in tune.seeds and o["seed"] not in firsts for _, _, o in drawn) and len({o["seed"] for _, _, o in drawn}) == len(drawn)
+    with pytest.raises(SystemExit, match="--draw 8 is too large"):
+        b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48), draw=8)
     assert b.flags_for({"open3d": 0.0125}, {"open3d": 0.01}, {"open3d": 0.01}, "lk_vibe") == ["open3d > 1.1×none+1mm"]
     assert b.flags_for({"orbslam3": 0.016}, {"orbslam3": 0.02}, {"orbslam3": 0.01}, "lk_vibe") == ["orbslam3 > 1.5×oracle"]
     assert b.flags_for({"open3d": 0.0105}, {"open3d": 0.01}, {"open3d": 0.01}, "lk_vibe") == []
