@@ -95,6 +95,10 @@ class _Ahead:
     ui: np.ndarray
     on: np.ndarray  # ... on the camera motion (the support the mask must leave)
     off_ids: np.ndarray  # ids of the tracks off the camera motion in this frame, away from depth edges
+    depth: np.ndarray | None = None  # depth (guard resolution) ...
+    pose: np.ndarray | None = None  # ... and the mask-blind camera pose: later masks are carried back with them ...
+    moved_ok: bool = False  # ... while each later frame's motion from its previous one is known
+    K: object = None  # intrinsics at the guard resolution
 
 
 @dataclass
@@ -447,49 +451,70 @@ class MaskGuard:
                 tl = np.concatenate([tl, labels[nv, nu]])
                 ids = np.concatenate([ids, motion.new_ids])
                 st = np.concatenate([st, np.zeros(len(nu), np.int8)])
-            ahead = _Ahead(proposal, P, r, labels, final_small, valid, open_, structure, ids, tl, vi, ui, st == 1, off_ids)
+            ahead = _Ahead(proposal, P, r, labels, final_small, valid, open_, structure, ids, tl, vi, ui, st == 1, off_ids, depth, motion.pose.copy(), motion.ok, K)
         return GuardDecision(mask, counts, share, loss, True, proposal & ~mask, mask & ~proposal, ahead)
 
     def revise(self, decision: GuardDecision, later: list[GuardDecision]) -> GuardDecision:
-        """Re-decide a frame once the next frames are known (``guard.lookahead``): a segment
-        whose tracks then moved off the camera motion (``min_moving_tracks`` of them,
-        ``moving_share`` of the segment's tracks; structure only on ``strong_tracks`` /
-        ``strong_share``) was a mover in this frame too, and is added, within the floor and
-        the support limit: whole when the proposal and the surroundings of those tracks
-        cover ``fill_support`` of it (or on strong evidence), else only where they do. Nothing
-        is released; the guard's memory is not changed."""
+        """Re-decide a frame once the next frames are known (``guard.lookahead``), with two kinds
+        of later evidence:
+
+        * a segment whose tracks then moved off the camera motion (``min_moving_tracks`` of
+          them, ``moving_share`` of the segment's tracks; structure only on ``strong_tracks`` /
+          ``strong_share``) was a mover in this frame too: added whole when the proposal and the
+          surroundings of those tracks cover ``fill_support`` of it (or on strong evidence),
+          else only where they do;
+        * with ``lookahead_carry``, the later frames' masks carried back into this frame with
+          the mask-blind poses and their depth: where this frame's depth agrees with a carried
+          point (within ``step_abs_m + step_rel * depth``), the mover was already there (a
+          mover in the first frame, before any motion could be seen). A segment (not
+          structure) that such pixels cover for ``fill`` of its area is added whole, elsewhere
+          the agreeing pixels themselves.
+
+        Additions go best evidence first, within the floor and the support limit. Nothing is
+        released; the guard's memory is not changed."""
         rec = decision.ahead
         if rec is None or not later:
             return decision
-        off = [d.ahead.off_ids for d in later if d.ahead is not None and len(d.ahead.off_ids)]
-        if not off or not len(rec.ids):
-            return decision
         o = self.opt
         nl = len(rec.open_)
-        flagged = np.isin(rec.ids, np.concatenate(off))
-        n_all = np.bincount(rec.tl, minlength=nl)
-        n_later = np.bincount(rec.tl[flagged], minlength=nl)
-        n_later[0] = 0
-        moving = (n_later >= o.min_moving_tracks) & (n_later >= o.moving_share * np.maximum(n_all, 1))
-        strong = (n_later >= o.strong_tracks) & (n_later >= o.strong_share * np.maximum(n_all, 1))
-        add = rec.open_ & ((moving & ~rec.structure) | strong)
-        if not add.any():
-            return decision
-        # as for a fill: the proposal and the surroundings of those tracks must cover enough of the segment
         areas = np.bincount(rec.labels.ravel(), minlength=nl)
-        S = rec.P | _disks(rec.P.shape, rec.vi[flagged], rec.ui[flagged], rec.radius)
-        whole = strong | (np.bincount(rec.labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1))
+        candidates: list[tuple[float, np.ndarray]] = []  # (evidence strength, pixels to add) at the guard resolution
+        off = [d.ahead.off_ids for d in later if d.ahead is not None and len(d.ahead.off_ids)]
+        if off and len(rec.ids):
+            flagged = np.isin(rec.ids, np.concatenate(off))
+            n_all = np.bincount(rec.tl, minlength=nl)
+            n_later = np.bincount(rec.tl[flagged], minlength=nl)
+            n_later[0] = 0
+            moving = (n_later >= o.min_moving_tracks) & (n_later >= o.moving_share * np.maximum(n_all, 1))
+            strong = (n_later >= o.strong_tracks) & (n_later >= o.strong_share * np.maximum(n_all, 1))
+            add = rec.open_ & ((moving & ~rec.structure) | strong)
+            if add.any():
+                # as for a fill: the proposal and the surroundings of those tracks must cover enough of the segment
+                S = rec.P | _disks(rec.P.shape, rec.vi[flagged], rec.ui[flagged], rec.radius)
+                whole = strong | (np.bincount(rec.labels[S], minlength=nl) >= o.fill_support * np.maximum(areas, 1))
+                for lab in np.flatnonzero(add):
+                    seg = rec.labels == lab
+                    candidates.append((2.0 + float(n_later[lab]), seg if whole[lab] else seg & S))
+        if o.lookahead_carry:
+            back = self._carried_back(rec, later) & ~rec.final
+            if back.any():
+                cover = np.bincount(rec.labels[back], minlength=nl)
+                cover[0] = 0
+                whole = rec.open_ & ~rec.structure & (cover >= o.fill * np.maximum(areas, 1))
+                for lab in np.flatnonzero(whole):
+                    candidates.append((1.0 + cover[lab] / areas[lab], rec.labels == lab))
+                rest = back & ~whole[rec.labels]
+                if rest.any():
+                    candidates.append((0.5, rest))
+        if not candidates:
+            return decision
         nvalid = max(int(rec.valid.sum()), 1)
         total_on = max(int(rec.on.sum()), 1)
-        order = np.flatnonzero(add)[np.argsort(-n_later[add], kind="stable")]  # the best evidence first
         small = rec.final.copy()
         on_masked = rec.on & small[rec.vi, rec.ui]
         added = 0
-        for lab in order:
-            seg = rec.labels == lab
-            if not whole[lab]:  # the evidence reaches only part of it: that part
-                seg &= S
-            trial = small | seg
+        for _, px in sorted(candidates, key=lambda c: -c[0]):  # the best evidence first
+            trial = small | px
             if float((rec.valid & ~trial).sum()) / nvalid < o.static_floor:
                 continue
             trial_on = rec.on & trial[rec.vi, rec.ui]
@@ -505,6 +530,39 @@ class MaskGuard:
         share = float((rec.valid & ~small).sum()) / nvalid
         loss = float(on_masked.sum()) / total_on
         return GuardDecision(mask, counts, share, loss, True, rec.proposal & ~mask, mask & ~rec.proposal, rec)
+
+    def _carried_back(self, rec: _Ahead, later: list[GuardDecision]) -> np.ndarray:
+        """The later frames' final masks moved back into ``rec``'s frame (lifted with their depth,
+        moved with the mask-blind poses, projected) where ``rec``'s own depth agrees with the
+        carried point: the surface a later mask covers was there already."""
+        o = self.opt
+        out = np.zeros(rec.final.shape, bool)
+        if rec.pose is None or rec.depth is None:
+            return out
+        h, w = out.shape
+        to_rec = np.linalg.inv(rec.pose)
+        for d in later:  # in frame order, as far as the chain of poses from this frame holds
+            a = d.ahead
+            if a is None or a.pose is None or a.depth is None or not a.moved_ok or a.final.shape != out.shape:
+                break
+            if not a.final.any():
+                continue
+            vs, us = np.nonzero(a.final & a.valid)
+            if not len(vs):
+                continue
+            X, _ = lift(np.stack([us, vs], 1).astype(np.float64), a.depth, a.K, 0.0, np.inf)
+            T = to_rec @ a.pose  # the later camera's points into this frame's camera
+            Y = X @ T[:3, :3].T + T[:3, 3]
+            u, v, front = project(Y, rec.K)
+            u, v = np.rint(u).astype(int), np.rint(v).astype(int)
+            ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+            u, v, z = u[ok], v[ok], Y[ok, 2]
+            here = rec.depth[v, u]
+            agree = rec.valid[v, u] & (np.abs(here - z) <= o.step_abs_m + o.step_rel * z)
+            out[v[agree], u[agree]] = True
+        if out.any():  # the forward warp's holes closed
+            out = (cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0) & rec.valid
+        return out
 
     def _remember(self, mask, hold, depth, seen, quiet=None) -> None:
         self._prev_mask, self._prev_hold, self._prev_depth, self._prev_seen, self._prev_quiet = mask, hold, depth, seen, quiet
