@@ -467,8 +467,9 @@ class MaskGuard:
           the mask-blind poses and their depth: where this frame's depth agrees with a carried
           point (within ``step_abs_m + step_rel * depth``), the mover was already there (a
           mover in the first frame, before any motion could be seen). A segment (not
-          structure) that such pixels cover for ``fill`` of its area is added whole, elsewhere
-          the agreeing pixels themselves.
+          structure) that such pixels cover for ``fill`` of its area is added whole; lone
+          agreeing pixels are not (on a wall a mover passes close to, the depth agrees by
+          coincidence).
 
         Additions go best evidence first, within the floor and the support limit. Nothing is
         released; the guard's memory is not changed."""
@@ -503,9 +504,6 @@ class MaskGuard:
                 whole = rec.open_ & ~rec.structure & (cover >= o.fill * np.maximum(areas, 1))
                 for lab in np.flatnonzero(whole):
                     candidates.append((1.0 + cover[lab] / areas[lab], rec.labels == lab))
-                rest = back & ~whole[rec.labels]
-                if rest.any():
-                    candidates.append((0.5, rest))
         if not candidates:
             return decision
         nvalid = max(int(rec.valid.sum()), 1)

@@ -367,6 +367,27 @@ def test_the_look_ahead_re_decides_the_first_frames():
     assert plain[0].ahead is None and MaskGuard(GuardOptions()).revise(plain[0], plain[1:]) is plain[0]
 
 
+def test_the_look_ahead_carries_later_masks_back_into_a_first_frame():
+    # a plain panel (no texture: no track on it to be flagged) moving from the first frame on; a
+    # detector finds it from frame 1, not in frame 0; carried back with the camera motion, the
+    # later masks meet frame 0's depth on the panel (it was there) and not on the wall behind
+    # the places it reaches later
+    plain = np.full((1024, 1024, 3), 90, np.uint8)
+    frames = sequence(6, panel_step=0.03, panel_tex=plain)
+    props = [np.zeros((H, W), bool)] + [f.gt_dynamic.copy() for f in frames[1:]]
+
+    def first_revised(**options):
+        guard = MaskGuard(GuardOptions(lookahead=4, **options))
+        decisions = [guard.check(f, p, guard.observe(f, f.gt_pose)) for f, p in zip(frames, props)]
+        return guard.revise(decisions[0], decisions[1:5])
+
+    gt = frames[0].gt_dynamic
+    assert f1(first_revised(lookahead_carry=False).mask, gt) < 0.05
+    carried = first_revised()
+    assert f1(carried.mask, gt) > 0.9 and carried.counts["revised"] >= 1
+    assert (carried.mask & ~gt).sum() < 0.05 * gt.sum()  # the wall the panel covers later stays
+
+
 def test_an_exact_mask_is_not_checked():
     f = render(0.0, -0.3)
     guard = MaskGuard(GuardOptions())
