@@ -496,7 +496,7 @@ class MaskGuard:
                 for lab in np.flatnonzero(add):
                     seg = rec.labels == lab
                     candidates.append((2.0 + float(n_later[lab]), seg if whole[lab] else seg & S))
-        if o.lookahead_carry:
+        if o.lookahead_carry and not rec.P.any():  # only where the detectors saw nothing yet: a later mask's false alarm carried back would spread
             back = self._carried_back(rec, later) & ~rec.final
             if back.any():
                 cover = np.bincount(rec.labels[back], minlength=nl)

@@ -198,7 +198,9 @@ def test_deterministic_runs_repeat_exactly_and_leave_open3d_as_they_found_it(tmp
 
     from semslam.sim import SyntheticSequence
 
-    seq = SyntheticSequence(SyntheticOptions(seed=2, frames=30, width=160, height=120, people=1))
+    # 320 x 240: at 160 x 120 the guard decides on 40 x 30 segments and Open3D's error swings by
+    # metres between sequences (seeds 3 and 4: 2.0 and 1.1 m), so no error bound means much there
+    seq = SyntheticSequence(SyntheticOptions(seed=2, frames=30, width=320, height=240, people=1))
     frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
     before = o3d.utility.get_max_threads()
     poses = []

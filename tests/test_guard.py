@@ -363,8 +363,8 @@ def test_the_look_ahead_re_decides_the_first_frames():
     assert first.counts["revised"] == 0 and not first.mask.any()  # the decision itself is left as it was
     # nothing later, or a guard without the look-ahead: the decision stands
     assert guard.revise(first, []) is first
-    plain = _run_guard(frames, props)
-    assert plain[0].ahead is None and MaskGuard(GuardOptions()).revise(plain[0], plain[1:]) is plain[0]
+    plain = _run_guard(frames, props, lookahead=0)
+    assert plain[0].ahead is None and MaskGuard(GuardOptions(lookahead=0)).revise(plain[0], plain[1:]) is plain[0]
 
 
 def test_the_look_ahead_carries_later_masks_back_into_a_first_frame():
