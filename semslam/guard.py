@@ -30,7 +30,9 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
 * **look-ahead** (``lookahead``, the pipeline's first ``lookahead_frames`` frames): a frame is
   re-decided (:meth:`MaskGuard.revise`) once the next frames are checked: its segments whose
   tracks then moved off the camera motion are added, whole when that evidence reaches far
-  enough, else where it reaches;
+  enough, else where it reaches; and in a frame nothing claimed yet (the first frame: no motion
+  can be seen in it) the segments that the next frames' masks, carried back with the camera
+  motion, meet at the depth they hold (``lookahead_carry``: the mover was already there);
 * **dense release** (``dense_release``): a masked piece that a segmenter's class verdict alone
   claims (``dense_semantic`` of it; no motion detector marks it), with no track off the camera
   motion inside it and no motion in the memory's last ``release_frames`` frames, is released when its

@@ -219,15 +219,18 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("case", sorted(CASES) + ["raises+lookahead"])
 def test_a_failing_plugin_stops_the_run_naming_it_and_keeps_the_frames_before(tmp_path, case):
+    # "+lookahead": the frames before the failing one are still waiting for the guard's
+    # look-ahead (guard.lookahead 3) when the detector fails: they are finished first
+    case, _, ahead = case.partition("+")
     kind, what, body, hook, said = CASES[case]
     src = (ODOMETRY if kind == "odometry" else DETECTOR).format(what=what, body=body, exit_in_map=case == "sys_exit")
     plugin = tmp_path / f"bad_{case}.py"
     plugin.write_text(src)
     args = ["plane", "--plugin", "tests.plugins.probe", "--plugin", plugin, "--writers", "map_ply", "--no-record", "--frames", "8", "--out", tmp_path / "out"]
     args += ["--odometry", "bad_odometry", "--detector", "probe"] if kind == "odometry" else ["--odometry", "probe_odometry", "--detector", "probe,bad_detector"]
-    r = semslam(*args)
+    r = semslam(*args, env={"SEMSLAM_GUARD__LOOKAHEAD": "3"} if ahead else None)
     assert r.returncode == 2, r.stderr
     msg = _error(r)
     assert f"bad_{kind}" in msg and hook in msg and "frame 0.100000" in msg and said in msg, msg
