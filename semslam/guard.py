@@ -97,10 +97,10 @@ class _Ahead:
     ui: np.ndarray
     on: np.ndarray  # ... on the camera motion (the support the mask must leave)
     off_ids: np.ndarray  # ids of the tracks off the camera motion in this frame, away from depth edges
-    depth: np.ndarray | None = None  # depth (guard resolution) ...
-    pose: np.ndarray | None = None  # ... and the mask-blind camera pose: later masks are carried back with them ...
-    moved_ok: bool = False  # ... while each later frame's motion from its previous one is known
-    K: object = None  # intrinsics at the guard resolution
+    depth: np.ndarray  # depth (guard resolution) ...
+    pose: np.ndarray  # ... and the mask-blind camera pose: later masks are carried back with them ...
+    moved_ok: bool  # ... while each later frame's motion from its previous one is known
+    K: object  # intrinsics at the guard resolution
 
 
 @dataclass
@@ -115,6 +115,21 @@ class GuardDecision:
     released: np.ndarray | None = None  # proposed pixels taken out (full size)
     added: np.ndarray | None = None  # pixels added beyond the proposal (full size)
     ahead: _Ahead | None = field(default=None, repr=False)  # with guard.lookahead: what MaskGuard.revise needs
+
+
+def _move_pixels(mask: np.ndarray, depth: np.ndarray, K, T: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels of ``mask`` that have depth, lifted with ``depth``, moved by ``T`` (their
+    camera's points into the target camera's frame) and projected with ``K`` into an image of
+    ``shape``: the source rows and columns, and the target rows, columns and depths of the ones
+    that land in front of the camera and inside the image."""
+    vs, us = np.nonzero(mask & (depth > 0))
+    X, _ = lift(np.stack([us, vs], 1).astype(np.float64), depth, K, 0.0, np.inf)
+    Y = X @ T[:3, :3].T + T[:3, 3]
+    u, v, front = project(Y, K)
+    u, v = np.rint(u).astype(int), np.rint(v).astype(int)
+    h, w = shape
+    ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    return vs[ok], us[ok], v[ok], u[ok], Y[ok, 2]
 
 
 def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) -> np.ndarray:
@@ -537,28 +552,15 @@ class MaskGuard:
         carried point: the surface a later mask covers was there already."""
         o = self.opt
         out = np.zeros(rec.final.shape, bool)
-        if rec.pose is None or rec.depth is None:
-            return out
-        h, w = out.shape
         to_rec = np.linalg.inv(rec.pose)
         for d in later:  # in frame order, as far as the chain of poses from this frame holds
             a = d.ahead
-            if a is None or a.pose is None or a.depth is None or not a.moved_ok or a.final.shape != out.shape:
+            if a is None or not a.moved_ok or a.final.shape != out.shape:
                 break
             if not a.final.any():
                 continue
-            vs, us = np.nonzero(a.final & a.valid)
-            if not len(vs):
-                continue
-            X, _ = lift(np.stack([us, vs], 1).astype(np.float64), a.depth, a.K, 0.0, np.inf)
-            T = to_rec @ a.pose  # the later camera's points into this frame's camera
-            Y = X @ T[:3, :3].T + T[:3, 3]
-            u, v, front = project(Y, rec.K)
-            u, v = np.rint(u).astype(int), np.rint(v).astype(int)
-            ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-            u, v, z = u[ok], v[ok], Y[ok, 2]
-            here = rec.depth[v, u]
-            agree = rec.valid[v, u] & (np.abs(here - z) <= o.step_abs_m + o.step_rel * z)
+            _, _, v, u, z = _move_pixels(a.final & a.valid, a.depth, a.K, to_rec @ a.pose, out.shape)
+            agree = rec.valid[v, u] & (np.abs(rec.depth[v, u] - z) <= o.step_abs_m + o.step_rel * z)
             out[v[agree], u[agree]] = True
         if out.any():  # the forward warp's holes closed
             out = (cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0) & rec.valid
@@ -632,23 +634,15 @@ class MaskGuard:
         pred = np.zeros(depth.shape, np.float32)
         if self._prev_mask is None or not self._prev_mask.any():
             return C, hold, seen, quiet, pred
-        vs, us = np.nonzero(self._prev_mask & (self._prev_depth > 0))
+        vs, us, v, u, z = _move_pixels(self._prev_mask, self._prev_depth, K, np.linalg.inv(motion.T_prev_cur), depth.shape)
         if not len(vs):
             return C, hold, seen, quiet, pred
-        X, _ = lift(np.stack([us, vs], 1).astype(np.float64), self._prev_depth, K, 0.0, np.inf)
-        Tc = np.linalg.inv(motion.T_prev_cur)
-        Xc = X @ Tc[:3, :3].T + Tc[:3, 3]
-        u, v, front = project(Xc, K)
-        u, v = np.rint(u), np.rint(v)
-        h, w = depth.shape
-        ok = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
-        u, v, hv, sv = u[ok].astype(int), v[ok].astype(int), self._prev_hold[vs[ok], us[ok]], self._prev_seen[vs[ok], us[ok]]
         C[v, u] = True
-        pred[v, u] = Xc[ok, 2]
-        hold[v, u] = hv
-        seen[v, u] = sv
+        pred[v, u] = z
+        hold[v, u] = self._prev_hold[vs, us]
+        seen[v, u] = self._prev_seen[vs, us]
         if self._prev_quiet is not None:
-            quiet[v, u] = self._prev_quiet[vs[ok], us[ok]]
+            quiet[v, u] = self._prev_quiet[vs, us]
         k = np.ones((3, 3), np.uint8)
         Cd = cv2.morphologyEx(C.astype(np.uint8), cv2.MORPH_CLOSE, k) > 0  # the forward warp's holes closed, its outline kept
         holes = Cd & ~C

@@ -325,7 +325,7 @@ class Pipeline:
         blas = None
         open3d_threads = None
         pending: deque[tuple[int, _Front | FrameError]] = deque()  # frames waiting for the guard's look-ahead
-        finishing = [False]  # a waiting frame's later stages (odometry, map, outputs) are running
+        finishing = False  # a waiting frame's later stages (odometry, map, outputs) are running
         try:
             blas = _limit_blas_threads(cfg.blas_threads)
             open3d_threads = _limit_open3d_threads(cfg.deterministic)
@@ -379,11 +379,12 @@ class Pipeline:
 
             def release(keep: int) -> None:
                 """Finish the waiting frames until ``keep`` are left, each with the later ones it waited for."""
+                nonlocal finishing
                 while len(pending) > keep:
                     j, item = pending.popleft()
-                    finishing[0] = True
+                    finishing = True
                     finish(j, item, [f for _, f in pending if isinstance(f, _Front)])
-                    finishing[0] = False
+                    finishing = False
 
             for i, frame, read_ms in self._frames(warm if warm is not None else start, n):
                 stop.check()
@@ -423,7 +424,7 @@ class Pipeline:
             log.warning("interrupted after %d frames; writing what was computed", done)
         except BaseException as e:  # noqa: BLE001 - results are written before re-raising
             error = e
-            if pending and not finishing[0]:  # a later frame's stage failed: the frames before it are finished with what is known
+            if pending and not finishing:  # a later frame's stage failed: the frames before it are finished with what is known
                 try:
                     release(0)
                 except Exception as e2:  # noqa: BLE001 - the first error is what is reported
