@@ -99,6 +99,7 @@ class KeyframeGraph:
     """Keyframe pose graph: frame-to-keyframe Open3D RGB-D tracking, ORB appearance loop closure verified by PnP + RGB-D odometry, Open3D LM optimisation."""
 
     name = "keyframe_graph"
+    guard_lookahead = 3  # the guard's look-ahead it runs with when the run leaves guard.lookahead unset (it gains on the tuning set; benchmarks/README.md)
     Config = KeyframeGraphConfig
 
     def __init__(self, options: dict) -> None:

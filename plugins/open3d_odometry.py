@@ -36,6 +36,7 @@ class Open3DOdometry:
     """Open3D RGB-D odometry (multi-scale hybrid photometric/geometric), frame-to-frame or frame-to-keyframe, static pixels only."""
 
     name = "open3d"
+    guard_lookahead = 3  # the guard's look-ahead it runs with when the run leaves guard.lookahead unset (it gains on the tuning set; benchmarks/README.md)
     Config = Open3DOdometryConfig
 
     def __init__(self, options: dict) -> None:

@@ -173,9 +173,9 @@ class GuardOptions(_Model):
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     memory_out: bool = True  # the memory's carried pixels beside static evidence join the mask (false: they are only carried on); this and memory_depth: runs without a segmenter only
     memory_depth: float = Field(0.05, ge=0)  # ... except where the depth seen now is at most this fraction beyond the carried depth (the mover is still there; farther: it left; 0: all goes)
-    lookahead: int = Field(
-        0, ge=0, le=30
-    )  # re-decide the first frames once this many later ones are checked (segments whose tracks then move, or that later masks carried back cover, are added); their odometry waits as long. 0: off (3, the best on the tuning set, helps Open3D and keyframe_graph but costs KISS-ICP on the evaluation kinds and the real crowd)
+    lookahead: int | None = Field(
+        None, ge=0, le=30
+    )  # re-decide the first frames once this many later ones are checked (segments whose tracks then move, or that later masks carried back cover, are added); their odometry waits as long. 0: off. None: the odometry backend's own guard_lookahead (open3d and keyframe_graph 3, chosen on the tuning set, where they gain; kiss_icp and orbslam3 0: KISS-ICP loses)
     lookahead_frames: int = Field(12, ge=1)  # ... the frames from the run's start that wait for it (chosen on the tuning set); later frames go through at once
     lookahead_carry: bool = True  # ... and the later frames' masks, carried back with the camera motion, add where this frame's depth agrees (the mover was already there)
     dense_release: bool = (

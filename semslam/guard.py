@@ -455,7 +455,7 @@ class MaskGuard:
             self._dense_hist = [(depth, motion.pose.copy()), *self._dense_hist][: max(o.dense_frames)] if motion.ok else []
         self._remember(final_small, new_hold, depth, new_seen, new_quiet)
         ahead = None
-        if o.lookahead > 0:
+        if (o.lookahead or 0) > 0:  # None (the backend's choice) is resolved by the pipeline
             open_ = fillable & ~dyn & ~static_ok
             open_[0] = False
             # every track the frame holds: the ones followed into it and the ones started on it

@@ -123,7 +123,10 @@ class Pipeline:
             return None
         if all(getattr(d, "exact_mask", False) or getattr(d, "name", None) == "none" for d in self.detectors):
             return None
-        return MaskGuard(self.config.guard)
+        opt = self.config.guard
+        if opt.lookahead is None:  # the odometry backend's own choice (``guard_lookahead``; 0 when it declares none)
+            opt = opt.model_copy(update={"lookahead": int(getattr(self.odometry, "guard_lookahead", 0))})
+        return MaskGuard(opt)
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -345,7 +348,7 @@ class Pipeline:
                 log.warning("skipping frame %d: %s", i, err)
 
             # guard.lookahead: each of the first frames' odometry waits for that many later frames' checks
-            ahead = cfg.guard.lookahead if self.guard is not None else 0
+            ahead = self.guard.opt.lookahead if self.guard is not None else 0
 
             def waiting(i: int) -> int:
                 """How many frames may still wait once frame ``i`` is checked."""
@@ -589,6 +592,7 @@ class Pipeline:
         metrics.update(_mask_summary(run.frame_metrics))
         guard = _guard_summary(run.frame_metrics)
         if guard:
+            guard["lookahead"] = self.guard.opt.lookahead if self.guard is not None else 0  # as run (the backend's choice when the config left it unset)
             metrics["guard"] = guard
         try:
             for extra in hook.semslam_metrics(run=run):

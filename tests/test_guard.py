@@ -430,6 +430,25 @@ def test_the_pipeline_counts_and_logs_the_guard(tmp_path):
         assert Pipeline(cfg2).guard is None
 
 
+def test_the_look_ahead_left_unset_is_the_odometry_backends_choice(tmp_path):
+    import json
+
+    from semslam.pipeline import Pipeline
+    from semslam_plugins.kiss_icp_backend import KissICPOdometry
+    from semslam_plugins.open3d_odometry import Open3DOdometry
+
+    assert Open3DOdometry.guard_lookahead == 3 and not hasattr(KissICPOdometry, "guard_lookahead")
+    cfg = RunConfig(source="synthetic", detectors=["lk_vibe_rgbd"], writers=[], source_options={"frames": 8}, recording={"enabled": False}, synthetic={"width": 320, "height": 240})
+    assert cfg.guard.lookahead is None
+    runs = {}
+    for odo, guard in (("open3d", {}), ("kiss_icp", {}), ("open3d", {"lookahead": 0})):
+        out = tmp_path / f"{odo}-{len(guard)}"
+        p = Pipeline(cfg.model_copy(update={"odometry": odo, "guard": GuardOptions(**guard), "out": str(out)}))
+        s = p.run()
+        runs[(odo, len(guard))] = (p.guard.opt.lookahead, s.metrics["guard"]["lookahead"], json.loads((out / "metrics.json").read_text())["guard"]["lookahead"])
+    assert runs == {("open3d", 0): (3, 3, 3), ("kiss_icp", 0): (0, 0, 0), ("open3d", 1): (0, 0, 0)}  # set in the config, it wins
+
+
 def test_the_recording_holds_the_guard_masks_and_scalars(tmp_path):
     """A real recording read back: the released / added masks on the camera image (every
     ``intermediates_every`` frames) and the per-frame counters as ``metrics/guard/...``."""
