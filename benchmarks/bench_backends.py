@@ -61,7 +61,7 @@ BACKENDS = {
     "keyframe_graph": ("keyframe_graph", {}),
 }
 
-#: per-scene option overrides: the synthetic room's walls lie beyond the 4 m indoor default
+#: per-scene option overrides: the synthetic loop's room reaches past the Open3D backends' 6 m default
 SCENE_OPTIONS = {
     "loop": {"open3d": {"depth_max": 7.0}, "keyframe_graph": {"depth_max": 7.0}, "kiss_icp": {"max_range": 7.0}},
 }

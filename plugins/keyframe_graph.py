@@ -53,7 +53,7 @@ class KeyframeGraphConfig(ComponentOptions):
     method: str = Field("hybrid", pattern="^(hybrid|point_to_plane|intensity)$")  # Open3D odometry term
     scale: float = Field(0.5, gt=0, le=1)  # resample images by this factor for tracking
     depth_min: float = Field(0.1, ge=0)  # metres; nearer depth is ignored
-    depth_max: float = Field(4.0, gt=0)  # metres; farther depth is ignored
+    depth_max: float = Field(6.0, gt=0)  # metres; farther depth is ignored (as open3d's: at 4 m a room's far walls left too little to track; benchmarks/README.md)
     iterations: tuple[int, ...] = (10, 5, 3)  # Gauss-Newton iterations per pyramid level
     min_static_fraction: float = Field(0.05, ge=0, le=1)  # below this share of static valid pixels, coast on the motion model
     min_fitness: float = Field(0.3, ge=0, le=1)  # a tracking result matching a lower share of the frame's usable pixels (static, depth in range) is a failure

@@ -220,6 +220,19 @@ def test_keyframe_graph_tracks_a_frame_whose_mover_is_masked(tmp_path):
 
     seq = SyntheticSequence(SyntheticOptions(seed=5, frames=20, movers=["box_slide"]))
     frames = CachedSource([seq.frame(i) for i in range(20)], seq.intrinsics, seq.description)
-    s = _run(tmp_path, "kg", source="synthetic", detectors=["oracle"], odometry="keyframe_graph", source_obj=frames, deterministic=True)
+    s = _run(tmp_path, "kg", source="synthetic", detectors=["oracle"], odometry="keyframe_graph", source_obj=frames, deterministic=True, components={"keyframe_graph": {"depth_max": 4.0}})
+    assert s.metrics["tracking_failures"] == 0, s.metrics["tracking_failures"]
+    assert s.metrics["ate_rmse_m"] < 0.02, s.metrics["ate_rmse_m"]
+
+
+def test_keyframe_graph_keeps_the_far_walls_of_a_room(tmp_path):
+    # a synthetic room (tuning seed 57, a carried box) with 72 % of the first frame beyond 4 m: with
+    # depth ignored beyond 4 m (the backend's former default) the tracking slid 15 cm in the first
+    # frame and the 40 frames ended 0.92 m off (Open3D, reading to 6 m: 0.9 cm)
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=57, frames=40, movers=["carried_box"]))
+    frames = CachedSource([seq.frame(i) for i in range(40)], seq.intrinsics, seq.description)
+    s = _run(tmp_path, "kg", source="synthetic", odometry="keyframe_graph", source_obj=frames, deterministic=True)
     assert s.metrics["tracking_failures"] == 0, s.metrics["tracking_failures"]
     assert s.metrics["ate_rmse_m"] < 0.02, s.metrics["ate_rmse_m"]
