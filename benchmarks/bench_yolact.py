@@ -17,7 +17,8 @@ model (``--weights`` and every ``--compare`` file), the person mask AP50 (COCOev
 person mask F1: the pixels of the union of the person detections scoring at least
 ``--f1-score`` (default 0.4, the detector's ``moving_min_score``) against the union of the
 ground-truth people, summed over the set. ``--target`` names the figure both must reach
-(default 0.7). Timing is skipped unless ``--speed`` is given too.
+(default 0.7). ``--input-size N`` (repeatable) runs every model at that square input instead
+of its own (the detector's ``input_size`` option). Timing is skipped unless ``--speed`` is given too.
 
 With ``--real DIR`` (a real TUM-layout sequence with ground-truth poses and no masks, e.g.
 ``bonn_crowd_830-909``) it prints per model the person detections per frame (score at least
@@ -76,15 +77,16 @@ def time_predictor(pred: Predictor, images: list[np.ndarray], n: int, warmup: in
     return {"ms_per_frame_median": round(ms, 2), "ms_per_frame_mean": round(1000 * float(np.mean(times)), 2), "fps": round(1000 / ms, 1), "frames": n, "detections_per_frame": round(dets / n, 1)}
 
 
-def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target: float = 0.7) -> dict:
-    """Person mask AP50 and pixel F1 of each weights file on each COCO folder; prints a table."""
+def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target: float = 0.7, input_sizes: list[int] | None = None) -> dict:
+    """Person mask AP50 and pixel F1 of each weights file on each COCO folder, at each of
+    ``input_sizes`` (default: the file's own input); prints a table."""
     from semslam_plugins.yolact.evaluate import F1_THRESHOLDS, eval_options, evaluate
 
     out: dict = {}
     print(f"{'set':<28} {'model':<36} {'people':>6} {'mask AP50':>9} {'mask F1':>8}  target {target:g}")
-    for w in weights:
-        model = load_weights(w)
-        name = Path(w).name
+    for w, size in [(w, s) for w in weights for s in (input_sizes or [None])]:
+        model = load_weights(w, input_size=size)
+        name = Path(w).name if not input_sizes else f"{Path(w).name} @ {model.arch.input_size}"
         for d in sets:
             m = evaluate(model, d, opts=eval_options(model), f1_thresholds=tuple(sorted({*F1_THRESHOLDS, f1_score})))
             person = m["mask"]["per_class"].get("person") or {}
@@ -188,6 +190,7 @@ def main() -> None:
     ap.add_argument("--compare", action="append", default=[], metavar="WEIGHTS", help="with --accuracy: another weights file to measure (repeatable)")
     ap.add_argument("--f1-score", type=float, default=0.4, help="with --accuracy: the score threshold of the person mask F1")
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
+    ap.add_argument("--input-size", action="append", type=int, default=[], metavar="N", help="with --accuracy: run each model at this square input instead of its own (repeatable)")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
     ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
     ap.add_argument("--real", metavar="DIR", help="a real TUM-layout sequence with ground-truth poses and no masks: person detections per frame, and how many lie on static structure")
@@ -200,7 +203,7 @@ def main() -> None:
         print(json.dumps({"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet)}, indent=2))
         return
     if args.accuracy:
-        acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target)
+        acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target, args.input_size)
         if not args.speed:
             print(json.dumps({"accuracy": acc}, indent=2))
             return

@@ -696,3 +696,7 @@ def test_eval_on_the_training_split_takes_exactly_its_images(tmp_path):
         assert json.loads((tmp_path / split / "metrics.json").read_text())["images"] == want
     r = CliRunner().invoke(app, ["yolact", "eval", str(weights), str(data), "--split", "test"])
     assert r.exit_code == 2 and "expected all, val or train" in r.output
+    assert json.loads((tmp_path / "all" / "metrics.json").read_text())["input_size"] == 128  # the file's own
+    r = CliRunner().invoke(app, ["yolact", "eval", str(weights), str(data), "--input-size", "160", "--out", str(tmp_path / "160")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "160" / "metrics.json").read_text())["input_size"] == 160

@@ -196,6 +196,7 @@ def evaluate_cmd(
     device: str = typer.Option("auto", "--device"),
     split: str = typer.Option("all", "--split", callback=_split_name, help="all | val | train: the images of the training's split by scene (85/15, as `semslam yolact train` with --seed)"),
     seed: int = typer.Option(0, "--seed", help="with --split: the split seed the training used"),
+    input_size: Optional[int] = typer.Option(None, "--input-size", min=64, help="square network input (default: the weights file's; the detector's input_size option)"),
 ) -> None:
     """Mask / box AP (COCOeval), per class, and a precision-recall curve over confidence thresholds."""
     from semslam_plugins.yolact.evaluate import eval_options, evaluate
@@ -215,7 +216,7 @@ def evaluate_cmd(
             indices = val_idx if split == "val" else train_idx
             if not indices:
                 raise EvaluationError(f"{data_dir}: the {split} split is empty (one scene, or no scene names in annotations.json)")
-        model = load_weights(weights, pick_device(device))
+        model = load_weights(weights, pick_device(device), input_size)
         with console.status("evaluating") as status:
             m = evaluate(model, data_dir, out, indices=indices, opts=eval_options(model, score_threshold, mask_threshold, preprocess), progress=lambda i, n: status.update(f"image {i}/{n}"))
     t = Table(title=f"{weights.name} on {data_dir}")

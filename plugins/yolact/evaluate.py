@@ -251,6 +251,7 @@ def evaluate(
     cat_ids = index.cat_ids
     metrics = {
         "images": len(idx),
+        "input_size": model.arch.input_size,
         "instances": len(coco["annotations"]),
         "detections": len(results),
         "mask": _cocoeval(gt, results, "segm", cat_ids, index.class_names),
