@@ -17,8 +17,8 @@ model (``--weights`` and every ``--compare`` file), the person mask AP50 (COCOev
 person mask F1: the pixels of the union of the person detections scoring at least
 ``--f1-score`` (default 0.4, the detector's ``moving_min_score``) against the union of the
 ground-truth people, summed over the set. ``--target`` names the figure both must reach
-(default 0.7). ``--input-size N`` (repeatable) runs every model at that square input instead
-of its own (the detector's ``input_size`` option). Timing is skipped unless ``--speed`` is given too.
+(default 0.7). ``--input-size N`` (repeatable; also with ``--real``) runs every model at that square input
+instead of its own (the detector's ``input_size`` option). Timing is skipped unless ``--speed`` is given too.
 
 With ``--real DIR`` (a real TUM-layout sequence with ground-truth poses and no masks, e.g.
 ``bonn_crowd_830-909``) it prints per model the person detections per frame (score at least
@@ -124,7 +124,7 @@ def static_pixels(frames: list, i: int, gap: int, abs_m: float = 0.04, rel: floa
     return static & known, known
 
 
-def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min_score: float = 0.4, static_share: float = 0.8, sheet: str | None = None) -> dict:
+def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min_score: float = 0.4, static_share: float = 0.8, sheet: str | None = None, input_sizes: list[int] | None = None) -> dict:
     """Person detections on a real sequence with ground-truth poses and no masks (``bonn_crowd_830-909``):
     per frame, how many person detections score at least ``min_score``, and how many of those lie
     on static structure (at least ``static_share`` of their pixels with known depth pass
@@ -143,8 +143,9 @@ def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min
     out: dict = {}
     print(f"{'model':<36} {'frames':>6} {'people/frame':>12} {'on static/frame':>15} {'static share of person px':>26}")
     tiles = []
-    for wpath in weights:
-        model = load_weights(wpath)
+    for wpath, size in [(w, s) for w in weights for s in (input_sizes or [None])]:
+        model = load_weights(wpath, input_size=size)
+        name = Path(wpath).name if not input_sizes else f"{Path(wpath).name} @ {model.arch.input_size}"
         o = eval_options(model)
         o.score_threshold = min_score
         pred = Predictor(model, o)
@@ -173,8 +174,8 @@ def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min
                 row_tiles.append(cv2.resize(img, (320, 240)))
         tiles.append(np.hstack(row_tiles) if row_tiles else None)
         share = px_static / px_known if px_known else float("nan")
-        out[Path(wpath).name] = {"frames": n, "person_detections_per_frame": n_det / n, "on_static_per_frame": n_static / n, "static_share_of_person_pixels": share, "min_score": min_score}
-        print(f"{Path(wpath).name:<36} {n:>6} {n_det / n:>12.2f} {n_static / n:>15.2f} {share:>26.3f}", flush=True)
+        out[name] = {"frames": n, "person_detections_per_frame": n_det / n, "on_static_per_frame": n_static / n, "static_share_of_person_pixels": share, "min_score": min_score}
+        print(f"{name:<36} {n:>6} {n_det / n:>12.2f} {n_static / n:>15.2f} {share:>26.3f}", flush=True)
     if sheet and all(t is not None for t in tiles):
         cv2.imwrite(sheet, np.vstack(tiles))
     return out
@@ -190,7 +191,7 @@ def main() -> None:
     ap.add_argument("--compare", action="append", default=[], metavar="WEIGHTS", help="with --accuracy: another weights file to measure (repeatable)")
     ap.add_argument("--f1-score", type=float, default=0.4, help="with --accuracy: the score threshold of the person mask F1")
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
-    ap.add_argument("--input-size", action="append", type=int, default=[], metavar="N", help="with --accuracy: run each model at this square input instead of its own (repeatable)")
+    ap.add_argument("--input-size", action="append", type=int, default=[], metavar="N", help="with --accuracy or --real: run each model at this square input instead of its own (repeatable)")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
     ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
     ap.add_argument("--real", metavar="DIR", help="a real TUM-layout sequence with ground-truth poses and no masks: person detections per frame, and how many lie on static structure")
@@ -200,7 +201,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.real:
-        print(json.dumps({"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet)}, indent=2))
+        print(json.dumps({"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet, input_sizes=args.input_size)}, indent=2))
         return
     if args.accuracy:
         acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target, args.input_size)
