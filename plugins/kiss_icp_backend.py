@@ -7,6 +7,16 @@ block of pixels) and registered with kiss-icp's own Python pipeline
 no deskewing (a depth image is a global-shutter snapshot), a short range
 window, centimetre voxels and a small initial correspondence threshold.
 
+ICP starts from the pipeline's mask-blind camera motion (``motion_prior``: the frame's LK
+tracks with depth, :mod:`semslam.motion`, the guard's own estimate; the backend declares
+``wants_motion``, so the pipeline tracks it in runs without the guard too) instead of
+kiss-icp's constant-velocity guess; where that motion is unknown the guess is kiss-icp's.
+In the synthetic rooms, whose walls let point-to-point ICP slide, the constant-velocity
+guess left it 7-14 cm off on some sequences (tuning draws 0-7, 96 sequences of 40 frames:
+mean ATE with ``none`` 1.61 cm, with ``lk_vibe_rgbd`` 1.49; from the tracks' motion 0.88 and
+0.67; ``python benchmarks/bench_rejection.py --set tuning --draw K --odometry kiss_icp``).
+The tables below were measured with the constant-velocity guess (``motion_prior: false``).
+
 A block's point is the centroid of its static pixels on the surface of its
 centre pixel (depth within ``block_tol``, 5 %, of the centre's), so the
 depth noise of the 16 pixels of a 4x4 block is averaged before ICP; a block
@@ -279,6 +289,7 @@ class KissICPOptions(ComponentOptions):
     threads: int = Field(0, ge=0)  # registration threads (0: all cores)
     min_points: int = Field(300, ge=3)  # fewer static points: coast on the constant-velocity model (tracking failure)
     max_step_m: float = Field(0.25, gt=0)  # a frame-to-frame jump larger than this counts as a failure and is rejected
+    motion_prior: bool = True  # start ICP from the pipeline's mask-blind camera motion (the guard's tracks, ctx.motion) when it is known, instead of the constant-velocity guess
     max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
     map_every: int = Field(2, ge=1)  # add every n-th registered frame to the local map (kiss-icp: 1); registration still runs on every frame
 
@@ -295,6 +306,7 @@ class KissICPOdometry:
             from semslam import ConfigError
 
             raise ConfigError(f"component {self.name!r}: max_range ({self.cfg.max_range}) must exceed min_range ({self.cfg.min_range})")
+        self.wants_motion = self.cfg.motion_prior  # the pipeline tracks the mask-blind motion for it even without the guard
         self._kiss = None
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
@@ -347,7 +359,8 @@ class KissICPOdometry:
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            ok, step = self._register(pts)
+            prior = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
+            ok, step = self._register(pts, prior.T_prev_cur if prior is not None and prior.ok else None)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
@@ -358,15 +371,17 @@ class KissICPOdometry:
         ctx.metrics["kiss_icp_points"] = float(len(pts))
         return PoseEstimate(frame.timestamp, pose, self.name, ok, {"points": int(len(pts))})
 
-    def _register(self, pts: np.ndarray) -> tuple[bool, float]:
-        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result."""
+    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None) -> tuple[bool, float]:
+        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
+
+        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity)."""
         k = self._kiss
         source, frame_down = k.voxelize(pts)  # pts are kiss-icp's preprocessed frame already (points())
         cap = self.cfg.max_source_points
         if cap and len(source) > cap:  # ICP's cost is iterations x points: an even subset of a deep room's points
             source = source[np.linspace(0, len(source) - 1, cap).astype(np.int64)]
         sigma = k.adaptive_threshold.get_threshold()
-        guess = k.last_pose @ k.last_delta
+        guess = k.last_pose @ (k.last_delta if delta is None else delta)
         if k.local_map.empty():
             new_pose = guess
         else:

@@ -196,6 +196,11 @@ def depth_segments(depth: np.ndarray, valid: np.ndarray, step_abs: float, step_r
     return labels, areas
 
 
+def motion_options(options) -> MotionOptions:
+    """The mask-blind motion's options out of the run config's ``guard`` section."""
+    return MotionOptions(**{k: getattr(options, k) for k in MotionOptions.__dataclass_fields__ if hasattr(options, k)})
+
+
 class MaskGuard:
     """Checks each frame's proposed dynamic mask against the mask-blind camera motion.
 
@@ -204,7 +209,7 @@ class MaskGuard:
 
     def __init__(self, options) -> None:
         self.opt = options
-        self.tracker = MotionTracker(MotionOptions(**{k: getattr(options, k) for k in MotionOptions.__dataclass_fields__ if hasattr(options, k)}))
+        self.tracker = MotionTracker(motion_options(options))
         self._prev_mask: np.ndarray | None = None  # the previous final mask (processing resolution)
         self._prev_hold: np.ndarray | None = None  # frames since its pixels last showed motion evidence
         self._prev_seen: np.ndarray | None = None  # frames in which its pixels showed motion evidence (capped)

@@ -28,10 +28,11 @@ from semslam.context import FrameContext, RunContext
 from semslam.errors import FrameError, PluginError, SemslamError, SourceError
 from semslam.eval import MaskCounts, trajectory_errors
 from semslam.geometry import start_pose
-from semslam.guard import COUNTERS, MaskGuard
+from semslam.guard import COUNTERS, MaskGuard, motion_options
 from semslam.io import atomic_path, atomic_write_json, atomic_write_text, safe_join
 from semslam.journal import JOURNAL, Journal, JournalState, frame_record, read_journal, skip_record
 from semslam.logitems import FrameLog
+from semslam.motion import MotionTracker
 from semslam.outputs import claim_results_folder, disk_full_error, is_disk_full, reserve_bytes
 from semslam.registry import Registry, get_plugin_manager
 from semslam.types import Frame, FrameResult, PoseEstimate
@@ -114,6 +115,8 @@ class Pipeline:
         self.writers = [self.registry.create("writer", n, config.component_options(n)) for n in config.writers]
         self.observers = list(observers or [])
         self.guard = self._make_guard()
+        # the mask-blind motion for an odometry backend that starts from it (``wants_motion``) in a run without the guard
+        self._motion = MotionTracker(motion_options(self.config.guard)) if self.guard is None and getattr(self.odometry, "wants_motion", False) else None
         self._segmented = any(callable(getattr(d, "semslam_segment", None)) for d in self.detectors)  # a segmenter in the run (the guard's memory rules differ)
 
     def _make_guard(self) -> MaskGuard | None:
@@ -476,8 +479,9 @@ class Pipeline:
         name = frame.stamp_name
         timed = self._timer(name, timings)
         guard = self.guard
-        if guard is not None:
-            ctx.motion = timed("motion", lambda: guard.observe(frame, start_pose(frame, ctx)))
+        tracker = guard.tracker if guard is not None else self._motion
+        if tracker is not None:
+            ctx.motion = timed("motion", lambda: tracker.track(frame.index, frame.rgb, frame.depth, frame.intrinsics, start_pose(frame, ctx)))
             run.motion_trajectory.append(PoseEstimate(frame.timestamp, ctx.motion.pose, "motion", ctx.motion.ok))
         for insts in timed("segment", lambda: hook.semslam_segment(frame=frame, ctx=ctx)):
             ctx.instances.extend(insts or [])

@@ -236,3 +236,18 @@ def test_keyframe_graph_keeps_the_far_walls_of_a_room(tmp_path):
     s = _run(tmp_path, "kg", source="synthetic", odometry="keyframe_graph", source_obj=frames, deterministic=True)
     assert s.metrics["tracking_failures"] == 0, s.metrics["tracking_failures"]
     assert s.metrics["ate_rmse_m"] < 0.02, s.metrics["ate_rmse_m"]
+
+
+def test_kiss_icp_starts_from_the_mask_blind_motion(tmp_path):
+    # a person crossing a synthetic room (tuning seed 23): from the constant-velocity guess
+    # point-to-point ICP slid along the room's walls (7.6 cm over 40 frames, `none`); started from
+    # the mask-blind camera motion of the frame's tracks, which the pipeline then tracks even
+    # without a detector, it stays on (0.6 cm)
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=23, frames=40, movers=["person_across"]))
+    frames = CachedSource([seq.frame(i) for i in range(40)], seq.intrinsics, seq.description)
+    runs = {p: _run(tmp_path, f"p{p}", source="synthetic", odometry="kiss_icp", source_obj=frames, deterministic=True, components={"kiss_icp": {"motion_prior": p}}) for p in (False, True)}
+    assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
+    ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
+    assert ate[True] < 0.02 and ate[True] < 0.5 * ate[False], ate
