@@ -97,6 +97,8 @@ class LKViBeConfig(_Model):
     grow_cut_static: bool = True  # take surfaces that the frame veto_gap back confirms (same depth through the rigid motion, within static_abs_m + static_rel * depth) or did not see (outside its view) out of the growing connectivity: a mover touching a table no longer takes the table (chosen)
     static_abs_m: float = Field(0.02, ge=0)  # ... the confirmation tolerance (chosen)
     static_rel: float = Field(0.01, ge=0)
+    grow_left: bool = True  # with depth and the rigid motion: also seed the depth-connected region beside the place a past surface left (seen beyond now), cut where depth and colour confirm it static: a mover sliding out of the view, whose leading edge is gone (chosen on the tuning set)
+    left_px: int = Field(6, ge=1)  # ... the region's pixels this close to where the surface left (processing px), at its depth (reaches past the change_window rim; chosen)
     grow_restore_px: int = Field(4, ge=0)  # cut regions grow back this far into their uncut region (a mover's parts overlapping its own past; chosen)
     grow_dilate: int = Field(5, ge=1)  # dilate the grown mask by this kernel (px; 1: none; chosen)
     grow_max_frac: float = Field(0.3, gt=0, le=1)  # regions larger than this fraction of the image are structure, not a mover (chosen)

@@ -160,10 +160,12 @@ class LKViBeDetector:
             return empty
         # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
-        new = confirmed = None
+        new = confirmed = left = None
         past = self._history[0] if self._history else None  # veto_gap frames back, or the oldest kept so far
         if past is not None and dproc is not None and past[1] is not None:
             new, confirmed = self._depth_change(dproc, past[1], K, past[2])
+            if cfg.grow_left:
+                left = self._left_edges(dproc, past[1], K, past[2])
         growing = cfg.depth_grow and new is not None
         need_vibe = cfg.run_vibe == "always" or not growing or cfg.grow_vibe_px > 0 or cfg.grow_support > 0
 
@@ -216,6 +218,10 @@ class LKViBeDetector:
                 seeds[px[okp, 1], px[okp, 0]] = True
             cut = confirmed & ~seeds if cfg.grow_cut_static else None
             grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg if seg is not None else None, cut)
+            if left is not None and left.any():  # a surface beside the place a surface left: its region, cut where depth and colour confirm it static (a mover overlaps its own past depth, not its own past look)
+                same = confirmed & self._same_colour(img, dproc, K, past[0], past[2])
+                left &= ~same  # a static surface the trail runs along is no seed
+                grown |= self._grow_in_depth(dproc, left, float(K[0, 0]), None, same)
             if cfg.grow_vibe_px > 0:  # grow only near what ViBe+ sees changed (a mover's region reaching into furniture it touches)
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.grow_vibe_px + 1, 2 * cfg.grow_vibe_px + 1))
                 grown &= cv2.dilate(final.view(np.uint8), k).view(bool)
@@ -247,6 +253,7 @@ class LKViBeDetector:
             "scale": sx,
             "vetoed": vetoed,
             "depth_new": new,
+            "left": left,
             "grown": grown,
         }
         self._remember(img, grey, depth, dproc)
@@ -360,6 +367,77 @@ class LKViBeDetector:
             lateral = dist * z / np.float32(f)
             out &= lateral * lateral + (z - zs) ** 2 <= cfg.grow_radius_m**2
         return out
+
+    def _same_colour(self, img: np.ndarray, z: np.ndarray, K: np.ndarray, past_img: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Pixels whose colour the past frame shows where the rigid camera motion (``T``: past ->
+        current) puts them (L1 over RGB below ``veto_diff``)."""
+        h, w = z.shape
+        R, t = T[:3, :3], T[:3, 3]
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        v, u = np.mgrid[0:h, 0:w]
+        X = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 0).reshape(3, -1)
+        P = R.T @ (X - t[:, None])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pu = np.rint(fx * P[0] / P[2] + cx)
+            pv = np.rint(fy * P[1] / P[2] + cy)
+        ok = (z.ravel() > 0) & (P[2] > 0) & (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
+        out = np.zeros(h * w, bool)
+        idx = np.nonzero(ok)[0]
+        diff = np.abs(img.reshape(-1, 3)[idx].astype(np.int16) - past_img[pv[idx].astype(int), pu[idx].astype(int)].astype(np.int16)).sum(axis=1)
+        out[idx] = diff < self.cfg.veto_diff
+        return out.reshape(h, w)
+
+    def _left_edges(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Seeds where a surface left: the past frame's points moved into this frame with the
+        rigid camera motion (``T``: past -> current) that this frame sees beyond all around
+        (``change_window``, ``change_abs_m + change_rel * depth``) are gone; the pixels of this
+        frame within ``left_px`` of where they land whose depth is theirs (within the same
+        depth-growing tolerance) are the surface that left, now beside its trail. A mover sliding out of the
+        view shows no leading edge, whose depth moves in; its trailing edge shows this.
+        A static point hidden now by something nearer is not seen beyond; one seen past a
+        depth edge under a slightly wrong pose is absorbed by the window.
+
+        :return: the seed mask (processing size).
+        """
+        cfg = self.cfg
+        R, t = T[:3, :3], T[:3, 3]
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
+        cur = np.ascontiguousarray(z, np.float32)
+        zmin = cv2.erode(np.where(cur > 0, cur, np.float32(1e4)).astype(np.float32), k)
+        gone, _ = np.empty(z.shape, bool), np.empty(z.shape, bool)
+        kernels.depth_change(
+            np.ascontiguousarray(past_z, np.float32),
+            cur,
+            zmin,
+            np.asarray(K, np.float64),
+            np.ascontiguousarray(R, np.float64),
+            np.asarray(-t, np.float64),
+            float(cfg.change_abs_m),
+            float(cfg.change_rel),
+            float(cfg.static_abs_m),
+            float(cfg.static_rel),
+            gone,
+            _,
+        )
+        seeds = np.zeros(z.shape, bool)
+        if not gone.any():
+            return seeds
+        v, u = np.nonzero(gone)
+        d = past_z[v, u].astype(np.float64)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        X = np.stack([(u - cx) * d / fx, (v - cy) * d / fy, d], 1) @ R.T + t
+        h, w = z.shape
+        ok = X[:, 2] > 1e-3
+        uu = np.rint(fx * X[ok, 0] / X[ok, 2] + cx).astype(int)
+        vv = np.rint(fy * X[ok, 1] / X[ok, 2] + cy).astype(int)
+        zz = X[ok, 2].astype(np.float32)
+        inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+        trail = np.zeros(z.shape, np.float32)
+        trail[vv[inside], uu[inside]] = zz[inside]
+        r = cfg.left_px
+        near = cv2.dilate(trail, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))  # the depth that left, beside its trail
+        seeds = (near > 0) & (trail == 0) & (cur > 0) & (np.abs(cur - near) <= cfg.grow_abs_m + cfg.grow_rel * near)
+        return seeds
 
     def _depth_change(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per pixel, compare the current depth with a past frame through the rigid camera motion.
