@@ -700,3 +700,35 @@ def test_a_mover_leaving_the_view_is_found_beside_the_place_it_left():
             left = seeds.scores()
     assert left["precision"] > 0.9 and left["recall"] > 0.02  # the seeds lie on the square
     assert recall[True] > 0.8 and recall[True] > recall[False] + 0.3, recall
+
+
+def test_same_colour_kernel_matches_the_numpy_definition():
+    from semslam_plugins.lk_vibe import kernels
+
+    rng = np.random.default_rng(4)
+    h, w, f = 30, 40, 50.0
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    z = rng.uniform(1.0, 3.0, (h, w)).astype(np.float32)
+    z[rng.random((h, w)) < 0.1] = 0
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([xx * 6, yy * 8, np.full((h, w), 100)], -1).astype(np.uint8)  # neighbours alike, far pixels not
+    past = img.copy()
+    past[rng.random((h, w)) < 0.3] = 0
+    c, s = np.cos(0.02), np.sin(0.02)
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    t = np.array([0.03, -0.01, 0.02])
+    out = np.empty((h, w), bool)
+    kernels.same_colour(z, img, past, K, np.ascontiguousarray(R.T), R.T @ t, 40.0, out)
+    want = np.zeros((h, w), bool)
+    for y in range(h):
+        for x in range(w):
+            if z[y, x] > 0:
+                X = z[y, x] * np.array([(x - K[0, 2]) / f, (y - K[1, 2]) / f, 1.0])
+                P = R.T @ (X - t)
+                if P[2] > 0:
+                    u, v = int(f * P[0] / P[2] + K[0, 2] + 0.5), int(f * P[1] / P[2] + K[1, 2] + 0.5)
+                    fu, fv = f * P[0] / P[2] + K[0, 2] + 0.5, f * P[1] / P[2] + K[1, 2] + 0.5
+                    if 0 <= fu < w and 0 <= fv < h:
+                        want[y, x] = np.abs(img[y, x].astype(int) - past[v, u].astype(int)).sum() < 40
+    np.testing.assert_array_equal(out, want)
+    assert 0 < want.sum() < want.size

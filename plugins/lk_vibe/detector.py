@@ -218,10 +218,15 @@ class LKViBeDetector:
                 seeds[px[okp, 1], px[okp, 0]] = True
             cut = confirmed & ~seeds if cfg.grow_cut_static else None
             grown = self._grow_in_depth(dproc, seeds, float(K[0, 0]), seg | fg if seg is not None else None, cut)
-            if left is not None and left.any():  # a surface beside the place a surface left: its region, cut where depth and colour confirm it static (a mover overlaps its own past depth, not its own past look)
+            # a surface beside the place a surface left: its region, cut where depth and colour confirm it
+            # static (a mover overlaps its own past depth, not its own past look); fewer seeds than a
+            # region needs grow nothing, so those frames skip the work
+            few = max(2.0, cfg.grow_min_seeds * dproc.size)
+            if left is not None and np.count_nonzero(left) >= few:
                 same = confirmed & self._same_colour(img, dproc, K, past[0], past[2])
                 left &= ~same  # a static surface the trail runs along is no seed
-                grown |= self._grow_in_depth(dproc, left, float(K[0, 0]), None, same)
+                if np.count_nonzero(left) >= few:
+                    grown |= self._grow_in_depth(dproc, left, float(K[0, 0]), None, same)
             if cfg.grow_vibe_px > 0:  # grow only near what ViBe+ sees changed (a mover's region reaching into furniture it touches)
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.grow_vibe_px + 1, 2 * cfg.grow_vibe_px + 1))
                 grown &= cv2.dilate(final.view(np.uint8), k).view(bool)
@@ -371,21 +376,19 @@ class LKViBeDetector:
     def _same_colour(self, img: np.ndarray, z: np.ndarray, K: np.ndarray, past_img: np.ndarray, T: np.ndarray) -> np.ndarray:
         """Pixels whose colour the past frame shows where the rigid camera motion (``T``: past ->
         current) puts them (L1 over RGB below ``veto_diff``)."""
-        h, w = z.shape
         R, t = T[:3, :3], T[:3, 3]
-        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        v, u = np.mgrid[0:h, 0:w]
-        X = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 0).reshape(3, -1)
-        P = R.T @ (X - t[:, None])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pu = np.rint(fx * P[0] / P[2] + cx)
-            pv = np.rint(fy * P[1] / P[2] + cy)
-        ok = (z.ravel() > 0) & (P[2] > 0) & (pu >= 0) & (pu < w) & (pv >= 0) & (pv < h)
-        out = np.zeros(h * w, bool)
-        idx = np.nonzero(ok)[0]
-        diff = np.abs(img.reshape(-1, 3)[idx].astype(np.int16) - past_img[pv[idx].astype(int), pu[idx].astype(int)].astype(np.int16)).sum(axis=1)
-        out[idx] = diff < self.cfg.veto_diff
-        return out.reshape(h, w)
+        out = np.empty(z.shape, bool)
+        kernels.same_colour(
+            np.ascontiguousarray(z, np.float32),
+            np.ascontiguousarray(img),
+            np.ascontiguousarray(past_img),
+            np.asarray(K, np.float64),
+            np.ascontiguousarray(R.T, np.float64),
+            np.asarray(R.T @ t, np.float64),
+            float(self.cfg.veto_diff),
+            out,
+        )
+        return out
 
     def _left_edges(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
         """Seeds where a surface left: the past frame's points moved into this frame with the
