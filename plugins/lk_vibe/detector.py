@@ -404,24 +404,8 @@ class LKViBeDetector:
         """
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
-        k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
         cur = np.ascontiguousarray(z, np.float32)
-        zmin = cv2.erode(np.where(cur > 0, cur, np.float32(1e4)).astype(np.float32), k)
-        gone, _ = np.empty(z.shape, bool), np.empty(z.shape, bool)
-        kernels.depth_change(
-            np.ascontiguousarray(past_z, np.float32),
-            cur,
-            zmin,
-            np.asarray(K, np.float64),
-            np.ascontiguousarray(R, np.float64),
-            np.asarray(-t, np.float64),
-            float(cfg.change_abs_m),
-            float(cfg.change_rel),
-            float(cfg.static_abs_m),
-            float(cfg.static_rel),
-            gone,
-            _,
-        )
+        gone, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T))  # the past frame's points "moved in" against this frame: left
         seeds = np.zeros(z.shape, bool)
         if not gone.any():
             return seeds
