@@ -590,16 +590,17 @@ def test_depth_change_kernel_flags_points_the_past_frame_saw_behind():
     z[10:20, 10:20] = 1.0  # a box that moved in
     z[0, 0] = 0.0  # invalid depth
     past = np.full((H, W), 3.0, np.float32)  # the past frame saw the wall everywhere
-    out, confirmed = np.empty((H, W), bool), np.empty((H, W), bool)
+    out, confirmed, same = np.empty((H, W), bool), np.empty((H, W), bool), np.empty((H, W), bool)
     t = np.array([0.1, 0.0, 0.0])  # the camera moved 10 cm along x
-    kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
-    assert out[10:20, 10:20].all()
+    none = np.zeros((0, 0, 3), np.uint8)  # no colour test
+    kernels.depth_change(z, past, past, none, none, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, 40.0, out, confirmed, same)
+    assert out[10:20, 10:20].all() and not same.any()
     assert not out[z > 2].any()
     # the wall is confirmed where the past frame saw it, and where its reprojection leaves the
     # past image (x - 40 * 0.1 / 3 < -0.5 for x = 0: not seen, no evidence either way)
     assert confirmed[z > 2].all() and not confirmed[10:20, 10:20].any() and not confirmed[0, 0]
     past[:] = 0.5  # something nearer hid everything in the past: no evidence
-    kernels.depth_change(z, past, past, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, out, confirmed)
+    kernels.depth_change(z, past, past, none, none, K, np.eye(3), t, 0.05, 0.03, 0.02, 0.01, 40.0, out, confirmed, same)
     assert not out.any() and not confirmed[:, 1:].any() and confirmed[1:, 0].all()  # column 0 leaves the past view
 
 
@@ -702,7 +703,7 @@ def test_a_mover_leaving_the_view_is_found_beside_the_place_it_left():
     assert recall[True] > 0.8 and recall[True] > recall[False] + 0.3, recall
 
 
-def test_same_colour_kernel_matches_the_numpy_definition():
+def test_depth_change_kernel_s_colour_test_matches_the_numpy_definition():
     from semslam_plugins.lk_vibe import kernels
 
     rng = np.random.default_rng(4)
@@ -717,8 +718,8 @@ def test_same_colour_kernel_matches_the_numpy_definition():
     c, s = np.cos(0.02), np.sin(0.02)
     R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
     t = np.array([0.03, -0.01, 0.02])
-    out = np.empty((h, w), bool)
-    kernels.same_colour(z, img, past, K, np.ascontiguousarray(R.T), R.T @ t, 40.0, out)
+    moved, confirmed, out = np.empty((h, w), bool), np.empty((h, w), bool), np.empty((h, w), bool)
+    kernels.depth_change(z, z, z, img, past, K, np.ascontiguousarray(R.T), R.T @ t, 0.05, 0.03, 0.02, 0.01, 40.0, moved, confirmed, out)
     want = np.zeros((h, w), bool)
     for y in range(h):
         for x in range(w):

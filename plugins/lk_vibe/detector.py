@@ -160,10 +160,11 @@ class LKViBeDetector:
             return empty
         # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
-        new = confirmed = left = None
+        new = confirmed = left = same = None
         past = self._history[0] if self._history else None  # veto_gap frames back, or the oldest kept so far
         if past is not None and dproc is not None and past[1] is not None:
-            new, confirmed = self._depth_change(dproc, past[1], K, past[2])
+            # with the trail seeds, the same pass tests the colour the past frame shows (their static cut)
+            new, confirmed, same = self._depth_change(dproc, past[1], K, past[2], *((img, past[0]) if cfg.grow_left else ()))
             if cfg.grow_left:
                 left = self._left_edges(dproc, past[1], K, past[2])
         growing = cfg.depth_grow and new is not None
@@ -223,7 +224,7 @@ class LKViBeDetector:
             # region needs grow nothing, so those frames skip the work
             few = max(2.0, cfg.grow_min_seeds * dproc.size)
             if left is not None and np.count_nonzero(left) >= few:
-                same = confirmed & self._same_colour(img, dproc, K, past[0], past[2])
+                same &= confirmed
                 left &= ~same  # a static surface the trail runs along is no seed
                 if np.count_nonzero(left) >= few:
                     grown |= self._grow_in_depth(dproc, left, float(K[0, 0]), None, same)
@@ -373,23 +374,6 @@ class LKViBeDetector:
             out &= lateral * lateral + (z - zs) ** 2 <= cfg.grow_radius_m**2
         return out
 
-    def _same_colour(self, img: np.ndarray, z: np.ndarray, K: np.ndarray, past_img: np.ndarray, T: np.ndarray) -> np.ndarray:
-        """Pixels whose colour the past frame shows where the rigid camera motion (``T``: past ->
-        current) puts them (L1 over RGB below ``veto_diff``)."""
-        R, t = T[:3, :3], T[:3, 3]
-        out = np.empty(z.shape, bool)
-        kernels.same_colour(
-            np.ascontiguousarray(z, np.float32),
-            np.ascontiguousarray(img),
-            np.ascontiguousarray(past_img),
-            np.asarray(K, np.float64),
-            np.ascontiguousarray(R.T, np.float64),
-            np.asarray(R.T @ t, np.float64),
-            float(self.cfg.veto_diff),
-            out,
-        )
-        return out
-
     def _left_edges(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
         """Seeds where a surface left: the past frame's points moved into this frame with the
         rigid camera motion (``T``: past -> current) that this frame sees beyond all around
@@ -405,7 +389,7 @@ class LKViBeDetector:
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         cur = np.ascontiguousarray(z, np.float32)
-        gone, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T))  # the past frame's points "moved in" against this frame: left
+        gone, _, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T))  # the past frame's points "moved in" against this frame: left
         seeds = np.zeros(z.shape, bool)
         if not gone.any():
             return seeds
@@ -426,7 +410,9 @@ class LKViBeDetector:
         seeds = (near > 0) & (trail == 0) & (cur > 0) & (np.abs(cur - near) <= cfg.grow_abs_m + cfg.grow_rel * near)
         return seeds
 
-    def _depth_change(self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _depth_change(
+        self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray, img: np.ndarray | None = None, past_img: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Per pixel, compare the current depth with a past frame through the rigid camera motion.
 
         Each pixel is moved with its depth into the past camera (``T``: past -> current) and
@@ -439,20 +425,26 @@ class LKViBeDetector:
         * *confirmed*: the past frame measured the point where it is now (within
           ``static_abs_m + static_rel * depth``): a static surface, or a part of a mover that
           overlaps its own past position; also where the point falls outside the past
-          frame's view (newly seen: no evidence of motion, and no seed can lie there).
+          frame's view (newly seen: no evidence of motion, and no seed can lie there);
+        * *same colour* (with ``img`` and ``past_img``): the past frame shows the pixel's colour
+          where it sees the point (L1 over RGB below ``veto_diff``), in the same pass.
 
-        :return: the two bool masks ``(moved_in, confirmed)``.
+        :return: the bool masks ``(moved_in, confirmed, same)``; ``same`` is None without images.
         """
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
         past = np.ascontiguousarray(past_z, np.float32)
         zmin = cv2.erode(np.where(past > 0, past, np.float32(1e4)).astype(np.float32), k)
-        moved_in, confirmed = np.empty(z.shape, bool), np.empty(z.shape, bool)
+        moved_in, confirmed, same = np.empty(z.shape, bool), np.empty(z.shape, bool), np.empty(z.shape, bool)
+        colour = img is not None and past_img is not None
+        none = np.zeros((0, 0, 3), np.uint8)
         kernels.depth_change(
             np.ascontiguousarray(z, np.float32),
             past,
             zmin,
+            np.ascontiguousarray(img) if colour else none,
+            np.ascontiguousarray(past_img) if colour else none,
             np.asarray(K, np.float64),
             np.ascontiguousarray(R.T, np.float64),
             np.asarray(R.T @ t, np.float64),
@@ -460,10 +452,12 @@ class LKViBeDetector:
             float(cfg.change_rel),
             float(cfg.static_abs_m),
             float(cfg.static_rel),
+            float(cfg.veto_diff),
             moved_in,
             confirmed,
+            same,
         )
-        return moved_in, confirmed
+        return moved_in, confirmed, (same if colour else None)
 
     def _shared(self, motion: Any, sx: float) -> GlobalMotion | None:
         """The global motion from the pipeline's mask-blind motion (``shared_motion``): its

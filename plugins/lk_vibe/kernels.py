@@ -7,8 +7,8 @@ as several full passes over the image or the sample stack.
   diffusion) restricted to the allowed pixels;
 * :func:`gather_columns`: the model resampling of a full re-warp;
 * :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its two depth
-  tests (the point moved in; the past frame confirms a static surface or did not see it);
-* :func:`same_colour`: the same reprojection, testing the colour the past frame shows there.
+  tests (the point moved in; the past frame confirms a static surface or did not see it), and
+  optionally the colour the past frame shows there.
 
 All loops are single-threaded and release the GIL (``nogil``), so the run's frame reader
 thread can decode meanwhile. Compiled code is cached next to this file.
@@ -102,6 +102,8 @@ def depth_change(
     z: np.ndarray,  # (H, W) float32 current depth, 0 = invalid
     past: np.ndarray,  # (H, W) float32 past depth, 0 = invalid
     zmin: np.ndarray,  # (H, W) float32 past depth eroded (window minimum), 1e4 where unknown
+    img: np.ndarray,  # (H, W, 3) uint8 current colour, or (0, 0, 3): no colour test
+    past_img: np.ndarray,  # (H, W, 3) uint8 past colour (with img)
     K: np.ndarray,  # (3, 3) float64 intrinsics
     Rt: np.ndarray,  # (3, 3) float64: current -> past rotation (R^T)
     tp: np.ndarray,  # (3,) float64: R^T t
@@ -109,10 +111,13 @@ def depth_change(
     rel: float,
     static_abs_m: float,
     static_rel: float,
+    max_diff: float,
     moved_in: np.ndarray,  # (H, W) bool out: the past frame saw farther than the point all around it
     confirmed: np.ndarray,  # (H, W) bool out: the past frame saw the point where it is (a static surface), or could not see it (outside its view)
+    same: np.ndarray,  # (H, W) bool out: the past frame shows the point's colour where it sees it (L1 over RGB below max_diff; False without img)
 ) -> None:
     H, W = z.shape
+    colour = img.shape[0] == H
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     rx = np.empty(W)
     for x in range(W):
@@ -126,6 +131,7 @@ def depth_change(
             d = z[y, x]
             moved_in[y, x] = False
             confirmed[y, x] = False
+            same[y, x] = False
             if not d > 0:
                 continue
             # the point in the past camera: R^T (d * ray - t)
@@ -144,44 +150,11 @@ def depth_change(
             moved_in[y, x] = (m < 1e4) and (m > pz + abs_m + rel * pz)
             q = past[v, u]
             confirmed[y, x] = q > 0 and abs(q - pz) <= static_abs_m + static_rel * pz
-
-
-@njit(**_JIT)
-def same_colour(
-    z: np.ndarray,  # (H, W) float32 current depth, 0 = invalid
-    img: np.ndarray,  # (H, W, 3) uint8 current colour
-    past_img: np.ndarray,  # (H, W, 3) uint8 past colour
-    K: np.ndarray,  # (3, 3) float64 intrinsics
-    Rt: np.ndarray,  # (3, 3) float64: current -> past rotation (R^T)
-    tp: np.ndarray,  # (3,) float64: R^T t
-    max_diff: float,
-    out: np.ndarray,  # (H, W) bool out: the past frame shows this colour where the rigid motion puts the point (L1 over RGB below max_diff)
-) -> None:
-    H, W = z.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    bx, by, bz = Rt[0, 0], Rt[1, 0], Rt[2, 0]
-    for y in range(H):
-        ry = (y - cy) / fy
-        ax, ay, az = Rt[0, 1] * ry + Rt[0, 2], Rt[1, 1] * ry + Rt[1, 2], Rt[2, 1] * ry + Rt[2, 2]
-        for x in range(W):
-            out[y, x] = False
-            d = z[y, x]
-            if not d > 0:
-                continue
-            rx = (x - cx) / fx
-            pz = (az + rx * bz) * d - tp[2]
-            if not pz > 0:
-                continue
-            inv = 1.0 / pz
-            fu = fx * ((ax + rx * bx) * d - tp[0]) * inv + cx + 0.5
-            fv = fy * ((ay + rx * by) * d - tp[1]) * inv + cy + 0.5
-            if not (fu >= 0.0 and fu < W and fv >= 0.0 and fv < H):
-                continue
-            u, v = int(fu), int(fv)
-            diff = 0
-            for c in range(3):
-                diff += abs(np.int32(img[y, x, c]) - np.int32(past_img[v, u, c]))  # int() of a uint8 is unsigned here
-            out[y, x] = diff < max_diff
+            if colour:
+                diff = 0
+                for c in range(3):
+                    diff += abs(np.int32(img[y, x, c]) - np.int32(past_img[v, u, c]))  # int() of a uint8 is unsigned here
+                same[y, x] = diff < max_diff
 
 
 @njit(**_JIT)
