@@ -77,6 +77,15 @@ def time_predictor(pred: Predictor, images: list[np.ndarray], n: int, warmup: in
     return {"ms_per_frame_median": round(ms, 2), "ms_per_frame_mean": round(1000 * float(np.mean(times)), 2), "fps": round(1000 / ms, 1), "frames": n, "detections_per_frame": round(dets / n, 1)}
 
 
+def _models(weights: list[str], input_sizes: list[int] | None):
+    """Each weights file loaded at each of ``input_sizes`` (default: its own input), with its name
+    for the tables (the input added when sizes are given)."""
+    for w in weights:
+        for size in input_sizes or [None]:
+            model = load_weights(w, input_size=size)
+            yield (Path(w).name if not input_sizes else f"{Path(w).name} @ {model.arch.input_size}"), model
+
+
 def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target: float = 0.7, input_sizes: list[int] | None = None) -> dict:
     """Person mask AP50 and pixel F1 of each weights file on each COCO folder, at each of
     ``input_sizes`` (default: the file's own input); prints a table."""
@@ -84,9 +93,7 @@ def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target:
 
     out: dict = {}
     print(f"{'set':<28} {'model':<36} {'people':>6} {'mask AP50':>9} {'mask F1':>8}  target {target:g}")
-    for w, size in [(w, s) for w in weights for s in (input_sizes or [None])]:
-        model = load_weights(w, input_size=size)
-        name = Path(w).name if not input_sizes else f"{Path(w).name} @ {model.arch.input_size}"
+    for name, model in _models(weights, input_sizes):
         for d in sets:
             m = evaluate(model, d, opts=eval_options(model), f1_thresholds=tuple(sorted({*F1_THRESHOLDS, f1_score})))
             person = m["mask"]["per_class"].get("person") or {}
@@ -143,9 +150,7 @@ def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min
     out: dict = {}
     print(f"{'model':<36} {'frames':>6} {'people/frame':>12} {'on static/frame':>15} {'static share of person px':>26}")
     tiles = []
-    for wpath, size in [(w, s) for w in weights for s in (input_sizes or [None])]:
-        model = load_weights(wpath, input_size=size)
-        name = Path(wpath).name if not input_sizes else f"{Path(wpath).name} @ {model.arch.input_size}"
+    for name, model in _models(weights, input_sizes):
         o = eval_options(model)
         o.score_threshold = min_score
         pred = Predictor(model, o)
