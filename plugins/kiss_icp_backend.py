@@ -17,6 +17,11 @@ mean ATE with ``none`` 1.61 cm, with ``lk_vibe_rgbd`` 1.49; from the tracks' mot
 0.67; ``python benchmarks/bench_rejection.py --set tuning --draw K --odometry kiss_icp``).
 The tables below were measured with the constant-velocity guess (``motion_prior: false``).
 
+The backend implements ``trial_pose`` (ICP against the local map, nothing committed), so the
+pipeline's pose check (``guard.pose_check``) can compare the checked mask's pose with the
+unmasked one; the alignment it chooses is not computed again, and the map still receives the
+checked mask's points.
+
 A block's point is the centroid of its static pixels on the surface of its
 centre pixel (depth within ``block_tol``, 5 %, of the centre's), so the
 depth noise of the 16 pixels of a 4x4 block is averaged before ICP; a block
@@ -310,6 +315,7 @@ class KissICPOdometry:
         self._kiss = None
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
+        self._trials: list[tuple] = []  # this frame's trial_pose results: (frame index, static mask, points, alignment)
 
     def kiss_config(self):
         """The :class:`kiss_icp.config.KISSConfig` these options stand for."""
@@ -348,19 +354,46 @@ class KissICPOdometry:
             float(c.block_tol),
         )
 
+    def _prior(self, ctx) -> np.ndarray | None:
+        """The frame-to-frame motion ICP starts from (``motion_prior``); None: constant velocity."""
+        prior = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
+        return prior.T_prev_cur if prior is not None and prior.ok else None
+
+    def trial_pose(self, frame, static_mask, ctx) -> np.ndarray | None:
+        """The world pose :meth:`semslam_estimate_pose` would return for ``static_mask``, the map
+        and motion model unchanged (the pipeline's pose check, ``guard.pose_check``); None before
+        the first frame or with too few static points. The alignment is kept: the same mask
+        given to :meth:`semslam_estimate_pose` next is not registered again."""
+        if self._kiss is None or self._kiss.local_map.empty():
+            return None
+        if self._trials and self._trials[0][0] != frame.index:
+            self._trials = []
+        pts = self.points(frame, static_mask)
+        if len(pts) < self.cfg.min_points:
+            return None
+        aligned = self._align(pts, self._prior(ctx))
+        self._trials.append((frame.index, static_mask, pts, aligned))
+        return self._origin @ aligned[1]
+
     @hookimpl
     def semslam_estimate_pose(self, frame, static_mask, ctx):
         from kiss_icp.kiss_icp import KissICP
 
-        pts = self.points(frame, static_mask)
+        chosen = getattr(ctx, "pose_mask", None)  # the pose check took another mask's pose
+        trials = {id(t[1]): t for t in self._trials if t[0] == frame.index}
+        self._trials = []
+        tried = trials.get(id(static_mask if chosen is None else chosen))
+        pts = tried[2] if tried is not None else self.points(frame, static_mask if chosen is None else chosen)
+        if chosen is not None and tried is not None:  # that pose, and the checked mask's points for the map
+            mapped = trials.get(id(static_mask))
+            tried = (*tried[:3], (*tried[3][:2], mapped[3][2] if mapped is not None else tried[3][2]))
         if self._kiss is None:
             self._kiss = KissICP(self.kiss_config())
             self._origin = frame.gt_pose.copy() if frame.gt_pose is not None else np.eye(4)
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            prior = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
-            ok, step = self._register(pts, prior.T_prev_cur if prior is not None and prior.ok else None)
+            ok, step = self._register(pts, self._prior(ctx), tried[3] if tried is not None else None)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
@@ -371,10 +404,11 @@ class KissICPOdometry:
         ctx.metrics["kiss_icp_points"] = float(len(pts))
         return PoseEstimate(frame.timestamp, pose, self.name, ok, {"points": int(len(pts))})
 
-    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None) -> tuple[bool, float]:
-        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
+    def _align(self, pts: np.ndarray, delta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ICP of ``pts`` against the local map (kiss-icp's pose frame), nothing changed: the
+        initial guess, the registered pose and the voxelised frame the map would receive.
 
-        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity)."""
+        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; None: the last one, constant velocity)."""
         k = self._kiss
         source, frame_down = k.voxelize(pts)  # pts are kiss-icp's preprocessed frame already (points())
         cap = self.cfg.max_source_points
@@ -383,9 +417,16 @@ class KissICPOdometry:
         sigma = k.adaptive_threshold.get_threshold()
         guess = k.last_pose @ (k.last_delta if delta is None else delta)
         if k.local_map.empty():
-            new_pose = guess
-        else:
-            new_pose = k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma)
+            return guess, guess, frame_down
+        return guess, k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma), frame_down
+
+    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, aligned: tuple | None = None) -> tuple[bool, float]:
+        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
+
+        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity).
+        :param aligned: :meth:`_align`'s result for these points, when a trial computed it."""
+        k = self._kiss
+        guess, new_pose, frame_down = aligned if aligned is not None else self._align(pts, delta)
         step = np.linalg.inv(k.last_pose) @ new_pose
         jump = float(np.linalg.norm(step[:3, 3]))
         if not np.all(np.isfinite(new_pose)) or jump > self.cfg.max_step_m:

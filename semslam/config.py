@@ -191,6 +191,9 @@ class GuardOptions(_Model):
         300, ge=0
     )  # a piece of the mask smaller than this (px of a 640 x 480 frame, scaled with the input's area) without a track off the camera motion in it or a pixel only a segmenter claims is dropped: a speck of noise (0: off)
     min_piece_px_segmented: int = Field(1500, ge=0)  # ... instead, with a segmenter in the run (its instances vouch for the movers it knows; chosen on the tuning set; 0: off)
+    pose_check: bool = True  # on a backend that can try a mask without committing to it (trial_pose: kiss_icp), the masked pose is checked against the unmasked one: the one farther from the mask-blind motion is not used
+    pose_check_lever_m: float = Field(2.0, ge=0)  # ... the gap of a pose to that motion: the shift it gives a point this far ahead (translation + lever x rotation angle)
+    pose_check_margin_m: float = Field(0.01, ge=0)  # ... the unmasked pose is taken when its gap is smaller by more than this (KISS-ICP strays from the motion by 0.5-2 cm a frame as it follows its map)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

@@ -55,6 +55,12 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   carry the camera motion, the segments holding most of them are released (a mask must not
   steer the camera).
 
+* **pose check** (``pose_check``, run by the pipeline after this module's decisions, on an
+  odometry backend that implements ``trial_pose``): the pose the checked mask gives is compared
+  with the pose without any mask, and the unmasked one is used where it agrees clearly better
+  with the mask-blind motion, in its step from the last pose and in where it lies
+  (``semslam.pipeline._pose_check``).
+
 Structure — segments larger than ``structure_fraction`` of the image (floor, walls, a mover
 standing on the floor joins it) — is filled only on strong evidence: ``strong_tracks`` tracks
 off the camera motion, ``strong_share`` of its tracks (a large flat mover); so is a segment

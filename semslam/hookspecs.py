@@ -154,7 +154,12 @@ def semslam_fuse_masks(frame: Frame, masks: list[DynamicMask], ctx: FrameContext
 def semslam_estimate_pose(frame: Frame, static_mask: np.ndarray, ctx: FrameContext) -> PoseEstimate | None:
     """Estimate the camera pose of ``frame`` from its static pixels. Stops at the first non-None result.
 
-    Exactly one odometry backend is registered during a run.
+    Exactly one odometry backend is registered during a run. A backend that can try a mask
+    without committing to it implements ``trial_pose(frame, static_mask, ctx)`` (the world pose
+    it would return, its state unchanged; None when it has none); the pipeline's pose check
+    (``guard.pose_check``) then compares the checked mask's pose with the unmasked one and, where
+    the mask steered the camera, sets ``ctx.pose_mask`` to the mask whose trial pose the backend
+    must return (``static_mask`` stays the checked mask, for what the backend maps).
 
     :param static_mask: ``H x W`` bool, ``True`` where the pixel may be used.
     :return: a :class:`~semslam.types.PoseEstimate` (camera-to-world).

@@ -510,6 +510,9 @@ class Pipeline:
             fused = decision.mask
             _log_guard(ctx, decision)
         static = ~dilate(fused, cfg.fusion.dilate_px)
+        ctx.pose_mask = None
+        if guard is not None and front.decision is not None and front.decision.checked and guard.opt.pose_check and run.trajectory and callable(getattr(self.odometry, "trial_pose", None)):
+            ctx.pose_mask = timed("pose_check", lambda: _pose_check(self.odometry, frame, static, ctx, run.trajectory[-1].pose, guard.opt))
         pose = timed("odometry", lambda: hook.semslam_estimate_pose(frame=frame, static_mask=static, ctx=ctx))
         if pose is None:
             raise PluginError(f"odometry {cfg.odometry!r} returned no pose for frame {name}")
@@ -767,14 +770,57 @@ def _log_guard(ctx: FrameContext, decision) -> None:
             lg.mask(f"{GUARD_MASKS}/added", decision.added, label="added", color=(255, 160, 0))
 
 
+def _motion_gap(prev: np.ndarray, cur: np.ndarray, T_prev_cur: np.ndarray) -> tuple[float, float]:
+    """How far the step from world pose ``prev`` to ``cur`` lies from the motion ``T_prev_cur``:
+    metres and degrees."""
+    d = np.linalg.inv(np.linalg.inv(prev) @ cur) @ T_prev_cur
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def _pose_check(odometry, frame, static: np.ndarray, ctx: FrameContext, prev: np.ndarray, opt) -> np.ndarray | None:
+    """The pose check (``guard.pose_check``): None (the odometry's pose comes from the checked
+    mask), or the mask without any claim, when the pose the checked mask gives lies clearly
+    farther from the mask-blind camera motion than the pose without it does (``ctx.pose_mask``).
+
+    The backend tries both (``trial_pose``: the world pose it would return for a static mask,
+    its state unchanged); each pose's gap to the mask-blind motion is the shift it gives a point
+    ``pose_check_lever_m`` ahead (translation + lever x rotation). The unmasked pose is taken when
+    its gap is smaller by more than ``pose_check_margin_m``: the mask removed evidence that agreed
+    with the camera and steered the pose (a claim that starves the backend, so that it has no
+    pose, counts as infinitely far). The backend still maps with the checked mask, and so do the
+    map writers. Logged: ``guard/pose_check_masked_m``, ``guard/pose_check_unmasked_m`` (the gaps;
+    -1: no pose) and ``guard/pose_unmasked`` (1 where the unmasked pose was taken; summed in
+    ``metrics.json``)."""
+    motion = ctx.motion
+    if motion is None or not motion.ok or static.all():
+        return None
+    blind = np.ones(static.shape, bool)
+    step, where = [], []  # each pose's gap to the mask-blind step from the last pose, and to the mask-blind pose
+    for mask in (static, blind):
+        pose = odometry.trial_pose(frame, mask, ctx)
+        if pose is None:  # no pose from this mask (too few points)
+            step.append(np.inf)
+            where.append(np.inf)
+            continue
+        for out, (a, b, T) in ((step, (prev, pose, motion.T_prev_cur)), (where, (pose, motion.pose, np.eye(4)))):
+            m, deg = _motion_gap(a, b, T)
+            out.append(m + opt.pose_check_lever_m * np.radians(deg))
+    if not np.isfinite(step[1]):
+        return None
+    unmasked = step[1] + opt.pose_check_margin_m < step[0] and where[1] < where[0]
+    ctx.metrics["guard/pose_check_masked_m"] = float(step[0]) if np.isfinite(step[0]) else -1.0
+    ctx.metrics["guard/pose_check_unmasked_m"] = float(step[1])
+    ctx.metrics["guard/pose_check_masked_drift_m"] = float(where[0]) if np.isfinite(where[0]) else -1.0
+    ctx.metrics["guard/pose_check_unmasked_drift_m"] = float(where[1])
+    ctx.metrics["guard/pose_unmasked"] = int(unmasked)
+    return blind if unmasked else None
+
+
 def _pose_gap(ctx: FrameContext, prev: np.ndarray, cur: np.ndarray) -> None:
     """How far the odometry's frame-to-frame motion (with the checked mask) lies from the
     mask-blind one: ``guard/pose_gap_m`` and ``guard/pose_gap_deg`` (a large gap on a frame
     says one of them is wrong: the odometry locked onto a mover, or the tracks did)."""
-    rel = np.linalg.inv(prev) @ cur
-    d = np.linalg.inv(rel) @ ctx.motion.T_prev_cur
-    ctx.metrics["guard/pose_gap_m"] = float(np.linalg.norm(d[:3, 3]))
-    ctx.metrics["guard/pose_gap_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    ctx.metrics["guard/pose_gap_m"], ctx.metrics["guard/pose_gap_deg"] = _motion_gap(prev, cur, ctx.motion.T_prev_cur)
 
 
 def _guard_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
@@ -789,6 +835,10 @@ def _guard_summary(frame_metrics: list[dict[str, float]]) -> dict[str, Any]:
     out["motion_lost"] = sum(1 for r in rows if not r.get("guard/motion_ok", 1))
     out["static_share_mean"] = float(np.mean([r["guard/static_share"] for r in rows]))
     out["support_loss_mean"] = float(np.mean([r["guard/support_loss"] for r in rows]))
+    checks = [r["guard/pose_unmasked"] for r in rows if "guard/pose_unmasked" in r]
+    if checks:
+        out["pose_checked"] = len(checks)
+        out["pose_unmasked"] = int(sum(checks))
     gaps = [r["guard/pose_gap_m"] for r in rows if "guard/pose_gap_m" in r]
     if gaps:
         out["pose_gap_m_median"] = float(np.median(gaps))

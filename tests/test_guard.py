@@ -514,3 +514,63 @@ def test_only_the_segmenters_claims_are_the_dense_checks_to_release():
     ctx = SimpleNamespace(instances=[SimpleNamespace(source="yolact")], masks=[DynamicMask("yolact", a), DynamicMask("lk_vibe_rgbd", b)])
     np.testing.assert_array_equal(_segmenters_only(fused, ctx), a & ~b)
     assert _segmenters_only(fused, SimpleNamespace(instances=[], masks=[DynamicMask("lk_vibe_rgbd", b)])) is None
+
+
+SCENE_CLAIM = """
+import numpy as np
+from semslam import DynamicMask, hookimpl
+
+
+class SceneClaim:
+    \"\"\"From frame 3 on, claims that everything but the mover moves: a mask that covers the whole static scene.\"\"\"
+
+    name = "scene_claim"
+
+    def __init__(self, options):
+        pass
+
+    @hookimpl
+    def semslam_detect_dynamic(self, frame, ctx):
+        return DynamicMask(self.name, ~frame.gt_dynamic if frame.index >= 3 else np.zeros(frame.shape, bool))
+
+
+@hookimpl
+def semslam_register_detectors():
+    return [SceneClaim]
+"""
+
+
+def test_the_pose_check_refuses_a_mask_that_steers_the_camera(tmp_path):
+    # a person crossing a synthetic room (tuning seed 23) and a detector claiming, from frame 3
+    # on, that everything but the person moves. The guard is set to let the claim through (no
+    # release or fill by tracks, no floor, no support limit): KISS-ICP then sees only the person
+    # and follows them. The pose check tries each frame without the mask too; the unmasked pose
+    # agrees with the mask-blind motion of the room's tracks, so it is the one used.
+    from semslam import runner
+    from semslam.apps.compare import CachedSource
+    from semslam.config import SyntheticOptions, build_config
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=23, frames=25, movers=["person_across"], width=320, height=240))
+    frames = [seq.frame(i) for i in range(25)]
+    (tmp_path / "scene_claim.py").write_text(SCENE_CLAIM)
+    lenient = {"static_tracks": 100000, "min_moving_tracks": 100000, "strong_tracks": 100000, "static_floor": 0.0, "max_support_loss": 1.0, "min_piece_px": 0}
+    runs = {}
+    for name, dets, check in (("none", ["none"], True), ("on", ["scene_claim"], True), ("off", ["scene_claim"], False)):
+        cfg = build_config(
+            detectors=dets,
+            odometry="kiss_icp",
+            writers=[],
+            out=tmp_path / name,
+            recording={"enabled": False},
+            plugins=[str(tmp_path / "scene_claim.py")],
+            guard={**lenient, "pose_check": check},
+            deterministic=True,
+        )
+        runs[name] = runner.run(cfg, source=CachedSource(frames, seq.intrinsics, seq.description)).metrics
+    ate = {k: m["ate_rmse_m"] for k, m in runs.items()}
+    assert ate["off"] > 0.1, ate  # the claim passed the guard and steered the camera
+    assert ate["on"] <= 1.1 * ate["none"] + 0.001, ate
+    g = runs["on"]["guard"]
+    assert g["pose_checked"] >= 20 and g["pose_unmasked"] >= 0.9 * g["pose_checked"], g
+    assert "pose_checked" not in runs["off"]["guard"] and "pose_checked" not in runs["none"].get("guard", {})  # no check without it, or without a mask
