@@ -783,13 +783,18 @@ def _pose_check(odometry, frame, static: np.ndarray, ctx: FrameContext, prev: np
     farther from the mask-blind camera motion than the pose without it does (``ctx.pose_mask``).
 
     The backend tries both (``trial_pose``: the world pose it would return for a static mask,
-    its state unchanged); each pose's gap to the mask-blind motion is the shift it gives a point
-    ``pose_check_lever_m`` ahead (translation + lever x rotation). The unmasked pose is taken when
-    its gap is smaller by more than ``pose_check_margin_m``: the mask removed evidence that agreed
-    with the camera and steered the pose (a claim that starves the backend, so that it has no
-    pose, counts as infinitely far). The backend still maps with the checked mask, and so do the
-    map writers. Logged: ``guard/pose_check_masked_m``, ``guard/pose_check_unmasked_m`` (the gaps;
-    -1: no pose) and ``guard/pose_unmasked`` (1 where the unmasked pose was taken; summed in
+    its state unchanged). Each pose is measured against the mask-blind motion twice, as the
+    shift it gives a point ``pose_check_lever_m`` ahead (translation + lever x rotation): its
+    step from the last pose against the tracks' step, and its place against the tracks' chained
+    pose. The unmasked pose is taken when its step gap is smaller by more than
+    ``pose_check_margin_m`` and its place gap is smaller too: the mask removed evidence that
+    agreed with the camera and steered the pose. The place test keeps the corrections a
+    backend's map asks for once a mask improves (a step away from the tracks' step, back
+    towards where the tracks put the camera). A claim that starves the backend, so that it has
+    no pose, counts as infinitely far. The backend still maps with the checked mask, and so do
+    the map writers. Logged: ``guard/pose_check_masked_m`` and ``..._unmasked_m`` (the step
+    gaps; -1: no pose), ``guard/pose_check_masked_drift_m`` and ``..._unmasked_drift_m`` (the
+    place gaps) and ``guard/pose_unmasked`` (1 where the unmasked pose was taken; summed in
     ``metrics.json``)."""
     motion = ctx.motion
     if motion is None or not motion.ok or static.all():
