@@ -8,8 +8,9 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
   "absolutely moving" classes (its ``moving_classes`` scoring ``moving_min_score``, without the
   pixels far from their median depth). Its *candidate* regions (``yolact``'s people under
   ``confirm_below``) stay only where ``fusion.confirm_overlap`` of them moves, while the motion
-  masks are trusted (below), from the second frame on (on the first, the motion detectors have
-  nothing to compare with, and the segmenter's verdict stands);
+  masks are trusted (below), once the run has had ``fusion.verdict_frames`` frames (3: before,
+  the motion detectors have nothing or too little to compare with, and the segmenter's verdict
+  stands);
 * every other instance of the segmenter scoring at least ``fusion.instance_min_score`` is judged
   whole: one of a moving class (``fusion.moving_classes``) is dynamic when the trusted motion
   masks cover ``fusion.confirm_overlap`` of it, one of any other class (a chair, a box) when they
@@ -152,11 +153,11 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     for s in segs:
         verdict |= s.mask
     trusted = _trust(motion, verdict, opts, state) >= opts.motion_trust
-    first = state is not None and not state.get("frames", 0)  # the motion detectors have no earlier frame to compare with
+    first = state is not None and state.get("frames", 0) < opts.verdict_frames  # the motion detectors have no (or too few) earlier frames to compare with
     if state is not None:
         state["frames"] = state.get("frames", 0) + 1
     dynamic = verdict.copy()
-    if trusted and not first:  # each candidate region of a segmenter joins only where motion confirms it (nothing can on the first frame: the segmenter's verdict stands)
+    if trusted and not first:  # each candidate region of a segmenter joins only where motion confirms it (nothing can in the first frames: the segmenter's verdict stands)
         for s in segs:
             for c in s.candidates or []:
                 dynamic &= ~c

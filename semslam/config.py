@@ -118,6 +118,7 @@ class SyntheticOptions(_Model):
 class FusionOptions(_Model):
     dilate_px: int = Field(5, ge=0)  # grow the fused dynamic mask by this many pixels
     confirm_overlap: float = Field(0.2, ge=0.0, le=1.0)  # a detector's candidate region joins the fused mask when this fraction of it is in another detector's mask
+    verdict_frames: int = Field(3, ge=0)  # per instance: a segmenter's verdict on its candidates stands for the run's first frames, while the motion detectors have too few earlier frames to confirm them (chosen on the tuning set)
     # per-instance fusion (semslam_plugins.fusion), with a segmenter's instances and a motion detector in the run
     instances: bool = True  # judge each segmented instance whole (false: the union with candidate confirmation)
     instance_min_score: float = Field(0.3, ge=0.0, le=1.0)  # instances scoring less are not judged (the motion masks pass over them)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from semslam.config import FusionOptions, RunConfig
 from semslam.types import DynamicMask, Instance
@@ -125,18 +126,19 @@ def test_motion_outside_instances_must_persist_from_one_frame_to_the_next():
     assert np.array_equal(far[1], person)  # moved 12 px: out of reach of 2 px
 
 
-def test_on_the_first_frame_an_unsure_person_stands_on_the_segmenters_word():
+@pytest.mark.parametrize("frames", [1, 3])
+def test_in_the_first_frames_an_unsure_person_stands_on_the_segmenters_word(frames):
     person = box(5, 45, 10, 25)
     unsure = inst("person", person, 0.45)  # over moving_min_score, under confirm_below: a candidate
     verdict = person.copy()
     empty = np.zeros(SHAPE, bool)
     masks = [DynamicMask("lk_vibe", empty), DynamicMask("yolact", verdict, candidates=[person])]
     state: dict = {}
-    opts = FusionOptions()
-    first = fuse_instances(masks, [unsure], SHAPE, opts, None, {"yolact"}, state)
-    assert np.array_equal(first, person)  # nothing can confirm motion yet: the segmenter's verdict stands
+    opts = FusionOptions(verdict_frames=frames)
+    for _ in range(frames):  # the motion detectors have too few earlier frames to confirm motion: the segmenter's verdict stands
+        assert np.array_equal(fuse_instances(masks, [unsure], SHAPE, opts, None, {"yolact"}, state), person)
     later = fuse_instances(masks, [unsure], SHAPE, opts, None, {"yolact"}, state)
-    assert not later.any()  # from the second frame on, unconfirmed by motion: left out
+    assert not later.any()  # from then on, unconfirmed by motion: left out
 
 
 def test_chair_without_motion_is_not_masked_and_its_noise_is_dropped():
