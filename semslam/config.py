@@ -118,7 +118,7 @@ class SyntheticOptions(_Model):
 class FusionOptions(_Model):
     dilate_px: int = Field(5, ge=0)  # grow the fused dynamic mask by this many pixels
     confirm_overlap: float = Field(0.2, ge=0.0, le=1.0)  # a detector's candidate region joins the fused mask when this fraction of it is in another detector's mask
-    verdict_frames: int = Field(3, ge=0)  # per instance: a segmenter's verdict on its candidates stands for the run's first frames, while the motion detectors have too few earlier frames to confirm them (chosen on the tuning set)
+    verdict_frames: int = Field(3, ge=0)  # a segmenter's verdict on its candidates stands for the run's first frames (too few earlier ones to confirm motion; chosen on the tuning set)
     # per-instance fusion (semslam_plugins.fusion), with a segmenter's instances and a motion detector in the run
     instances: bool = True  # judge each segmented instance whole (false: the union with candidate confirmation)
     instance_min_score: float = Field(0.3, ge=0.0, le=1.0)  # instances scoring less are not judged (the motion masks pass over them)
@@ -194,7 +194,7 @@ class GuardOptions(_Model):
     min_piece_px_segmented: int = Field(1500, ge=0)  # ... instead, with a segmenter in the run (its instances vouch for the movers it knows; chosen on the tuning set; 0: off)
     pose_check: bool = True  # on a backend that can try a mask without committing to it (trial_pose: kiss_icp), the masked pose is checked against the unmasked one: the one farther from the mask-blind motion is not used
     pose_check_lever_m: float = Field(2.0, ge=0)  # ... the gap of a pose to that motion: the shift it gives a point this far ahead (translation + lever x rotation angle)
-    pose_check_margin_m: float = Field(0.01, ge=0)  # ... the unmasked pose is taken when its gap is smaller by more than this (KISS-ICP strays from the motion by 0.5-2 cm a frame as it follows its map)
+    pose_check_margin_m: float = Field(0.01, ge=0)  # ... the unmasked pose is taken when its step gap is smaller by more than this (and its place gap smaller too)
     static_floor: float = Field(0.2, ge=0, le=1)  # keep at least this share of the valid depth static
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 

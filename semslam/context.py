@@ -62,4 +62,4 @@ class FrameContext:
     masks: list[DynamicMask] = field(default_factory=list)
     metrics: dict[str, float] = field(default_factory=dict)
     motion: CameraMotion | None = None  # the camera motion since the previous frame, estimated before the detectors and blind to every mask (None: the guard is off)
-    pose_mask: np.ndarray | None = None  # set by the pose check (guard.pose_check) when the checked mask steered the camera: the static mask whose trial pose (trial_pose) the odometry returns; static_mask stays the checked one, for what it maps
+    pose_mask: np.ndarray | None = None  # set by the pose check (guard.pose_check): the static mask whose trial pose the odometry returns (static_mask: what it maps)
