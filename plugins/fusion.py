@@ -153,11 +153,11 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     for s in segs:
         verdict |= s.mask
     trusted = _trust(motion, verdict, opts, state) >= opts.motion_trust
-    first = state is not None and state.get("frames", 0) < opts.verdict_frames  # the motion detectors have no (or too few) earlier frames to compare with
+    young = state is not None and state.get("frames", 0) < opts.verdict_frames  # the motion detectors have no (or too few) earlier frames to compare with
     if state is not None:
         state["frames"] = state.get("frames", 0) + 1
     dynamic = verdict.copy()
-    if trusted and not first:  # each candidate region of a segmenter joins only where motion confirms it (nothing can in the first frames: the segmenter's verdict stands)
+    if trusted and not young:  # each candidate region of a segmenter joins only where motion confirms it (nothing can in the first frames: the segmenter's verdict stands)
         for s in segs:
             for c in s.candidates or []:
                 dynamic &= ~c

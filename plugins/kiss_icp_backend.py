@@ -380,20 +380,22 @@ class KissICPOdometry:
         from kiss_icp.kiss_icp import KissICP
 
         chosen = getattr(ctx, "pose_mask", None)  # the pose check took another mask's pose
+        want = static_mask if chosen is None else chosen
         trials = {id(t[1]): t for t in self._trials if t[0] == frame.index}
         self._trials = []
-        tried = trials.get(id(static_mask if chosen is None else chosen))
-        pts = tried[2] if tried is not None else self.points(frame, static_mask if chosen is None else chosen)
-        if chosen is not None and tried is not None:  # that pose, and the checked mask's points for the map
-            mapped = trials.get(id(static_mask))
-            tried = (*tried[:3], (*tried[3][:2], mapped[3][2] if mapped is not None else tried[3][2]))
+        tried = trials.get(id(want))
+        pts = tried[2] if tried is not None else self.points(frame, want)
+        aligned = tried[3] if tried is not None else None
+        mapped = trials.get(id(static_mask)) if chosen is not None else None
+        if aligned is not None and mapped is not None:  # that pose, and the checked mask's points for the map
+            aligned = (aligned[0], aligned[1], mapped[3][2])
         if self._kiss is None:
             self._kiss = KissICP(self.kiss_config())
             self._origin = frame.gt_pose.copy() if frame.gt_pose is not None else np.eye(4)
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            ok, step = self._register(pts, self._prior(ctx), tried[3] if tried is not None else None)
+            ok, step = self._register(pts, self._prior(ctx), aligned)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
