@@ -319,7 +319,10 @@ class MaskGuard:
         # memory does not shield a segment from it)
         if len(tl):
             n_free = np.bincount(tl[(st == 1) & ~P[vi, ui]], minlength=nl)
-            n_free_c = np.bincount(tl[(st == 1) & ~(P | C)[vi, ui]], minlength=nl)  # a paused mover's own tracks are static: only those beside it count
+            PC = P | C
+            if o.beside_px > 0:  # the carried mask is the last one moved with the estimated motion: a paused mover's rim may fall just outside it
+                PC = cv2.dilate(PC.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * o.beside_px + 1,) * 2)) > 0
+            n_free_c = np.bincount(tl[(st == 1) & ~PC[vi, ui]], minlength=nl)  # a paused mover's own tracks are static: only those beside it count
         else:
             n_free = n_free_c = np.zeros(nl, int)
         fillable = n_free < o.static_tracks

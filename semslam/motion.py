@@ -40,9 +40,11 @@ class MotionOptions:
     win_size: int = 11  # LK window (processing px)
     max_level: int = 2  # LK pyramid levels above the base (2: up to ~20 processing px per frame)
     fb_max_px: float = 1.0  # forward-backward check (processing px)
-    inlier_px: float = 1.0  # reprojection tolerance of a track under the frame-to-frame camera motion (processing px)
-    baseline: int = 5  # tracks are also tested against the motion over up to this many frames (a slow mover's drift adds up; the camera's error does not)
-    baseline_px: float = 1.5  # ... within this reprojection error (processing px)
+    inlier_px: float = 1.0  # reprojection tolerance of a track under the frame-to-frame camera motion (processing px) ...
+    inlier_drift_m: float = 0.002  # ... plus the shift this error of the motion's translation gives a point at its depth (the tracks' verdict only; the fit uses inlier_px)
+    baseline: int = 5  # tracks are also tested against the motion over up to this many frames (a slow mover's drift adds up faster than the camera's error)
+    baseline_px: float = 1.5  # ... within this reprojection error (processing px) ...
+    baseline_drift_m: float = 0.002  # ... plus the shift that this much drift of the chained motion per frame gives a point at its depth (near surfaces show the chain's error most)
     inlier_abs_m: float = 0.03  # ... and 3D tolerance where both frames have depth: abs + rel * depth
     inlier_rel: float = 0.03
     iterations: int = 100  # RANSAC hypotheses (scored preemptively: all on 64 tracks, the best 8 on all)
@@ -299,6 +301,8 @@ class MotionTracker:
                 T1 = self._refine_pnp(T1, X0[tight], uv1[tight])
             T = T1
             mask = self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1)[0]
+        if o.inlier_drift_m > 0:  # the tracks' verdict allows for the fit's own error, larger on near points
+            mask = self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1, o.inlier_drift_m)[0]
         n_in = int((mask & both).sum())
         if n_in < o.min_inliers:
             return self._velocity.copy(), state, False, {"reason": "no consensus", "inliers": n_in}
@@ -330,15 +334,18 @@ class MotionTracker:
             return T
         return np.linalg.inv(out)
 
-    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1):
-        """(B, N) bool: tracks consistent with each hypothesis T_prev_cur."""
+    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1, drift: float = 0.0):
+        """(B, N) bool: tracks consistent with each hypothesis T_prev_cur (``drift``: the
+        tolerance grows by the shift that this error of the motion's translation gives a point
+        at its depth)."""
         o, K = self.opt, self.K
         R, t = Ts[:, :3, :3], Ts[:, :3, 3]
         # previous points in the current camera: R^T (X0 - t), as one batched product
         Xp = np.matmul((X0[None, :, :] - t[:, None, :]).astype(np.float32), R.astype(np.float32))
         u, v, front = project(Xp, K)
         e2 = (u - uv1[None, :, 0]) ** 2 + (v - uv1[None, :, 1]) ** 2
-        good = (e2 < o.inlier_px**2) & front & ok0[None]
+        tol_px = o.inlier_px + K.fx * drift / np.maximum(Xp[..., 2], 1e-3) if drift > 0 else o.inlier_px
+        good = (e2 < tol_px**2) & front & ok0[None]
         diff = Xp - X1[None].astype(np.float32)
         d3 = (diff * diff).sum(2)
         tol = o.inlier_abs_m + o.inlier_rel * X1[None, :, 2]
@@ -387,8 +394,10 @@ class MotionTracker:
                 continue
             X, ok = lift(hist[sel, k], d_k, K, o.depth_min, o.depth_max)
             T = np.linalg.inv(pose) @ pose_k  # current camera <- camera k + 1 frames back
-            u, v, front = project(X @ T[:3, :3].T + T[:3, 3], K)
+            Y = X @ T[:3, :3].T + T[:3, 3]
+            u, v, front = project(Y, K)
             good = ok & front
             e2 = (u - uv[sel, 0]) ** 2 + (v - uv[sel, 1]) ** 2
-            out[sel[good & (e2 > o.baseline_px**2)]] = True
+            tol = o.baseline_px + (K.fx * o.baseline_drift_m * (k + 1)) / np.maximum(Y[:, 2], 1e-3) if o.baseline_drift_m > 0 else o.baseline_px
+            out[sel[good & (e2 > tol**2)]] = True
         return out

@@ -10,7 +10,7 @@ import pytest
 
 from semslam.config import GuardOptions, RunConfig
 from semslam.guard import COUNTERS, MaskGuard, depth_segments
-from semslam.motion import MotionTracker, kabsch
+from semslam.motion import MotionOptions, MotionTracker, kabsch, lift, project
 from semslam.types import Frame, Intrinsics
 
 W, H = 320, 240
@@ -120,6 +120,55 @@ def test_motion_follows_the_camera_and_flags_the_mover_tracks():
     assert abs(tr.pose[0, 3] - frames[-1].gt_pose[0, 3]) < 0.02
 
 
+def _near_far_tracks(frames: int = 1):
+    """Tracks on a static surface 0.6 m away (the left half of the image, top), a mover at the
+    same depth (left half, bottom) and a static wall at 3 m (right half); the depth image of
+    the scene; and where the tracks are after the camera moved 1 cm sideways a frame and the
+    mover 1.5 cm, ``frames`` frames later, with the camera motion over them estimated 4 mm off
+    (within the mask-blind motion's frame-to-frame error on real frames)."""
+
+    def grid(u0, u1, v0, v1):
+        return np.stack(np.meshgrid(np.linspace(u0, u1, 6), np.linspace(v0, v1, 4)), -1).reshape(-1, 2)
+
+    uv0 = np.concatenate([grid(20, 140, 20, 100), grid(20, 140, 140, 220), grid(180, 300, 20, 220)])
+    near, mover, far = np.repeat(np.arange(3), 24)[None] == np.arange(3)[:, None]
+    depth = np.where(np.arange(W)[None, :] < W // 2, 0.6, WALL_Z) * np.ones((H, 1))
+    X0 = lift(uv0, depth, K, 0.1, 8.0)[0]
+    X1 = X0 - [0.01 * frames, 0.0, 0.0]  # X_cur = X_prev - t
+    X1[mover] += [0.015 * frames, 0.0, 0.0]
+    u, v, _ = project(X1, K)
+    T_est = np.eye(4)
+    T_est[0, 3] = 0.01 * frames + 0.004
+    return uv0, depth.astype(np.float32), X0, X1, np.stack([u, v], 1), T_est, near, far, mover
+
+
+def test_the_tracks_verdict_allows_for_the_motions_own_error_at_their_depth():
+    _, _, X0, X1, uv1, T_est, near, far, mover = _near_far_tracks()
+    ok = np.ones(len(X0), bool)
+    tr = MotionTracker(MotionOptions(inlier_drift_m=0.002))
+    tr.K = K
+    strict = tr._inliers_batch(T_est[None], X0, X1, ok, ok, uv1)[0]
+    allowed = tr._inliers_batch(T_est[None], X0, X1, ok, ok, uv1, tr.opt.inlier_drift_m)[0]
+    # 4 mm of error moves a point 0.6 m away by 1.7 px, one at 3 m by 0.3: without the allowance
+    # the near static surface is off the camera motion, as the mover is
+    assert strict[far].all() and not strict[near].any() and not strict[mover].any()
+    assert allowed[far].all() and allowed[near].all() and not allowed[mover].any()
+
+
+def test_the_baseline_test_allows_for_the_chained_motions_drift_at_their_depth():
+    uv0, depth, _, _, uv3, T_est, near, far, mover = _near_far_tracks(frames=3)
+    for drift in (0.0, 0.002):
+        tr = MotionTracker(MotionOptions(baseline_drift_m=drift))
+        tr.K = K
+        tr._past = [(depth, np.eye(4))] * 3  # [k]: k + 1 frames back; the tracks were last seen 3 back
+        hist = np.full((len(uv0), 5, 2), np.nan, np.float32)
+        hist[:, 2] = uv0
+        flagged = tr._baseline_outliers(uv3, hist, depth, T_est)  # the chained pose: 3 cm and 4 mm
+        assert flagged[mover].all() and not flagged[far].any()
+        # without the allowance the 4 mm flag the near static surface (1.7 px against 1.5)
+        assert flagged[near].all() if drift == 0 else not flagged[near].any()
+
+
 # -- the guard ----------------------------------------------------------------------------------
 
 
@@ -168,10 +217,12 @@ def edges(frame: Frame, width_px: int = 12) -> np.ndarray:
 
 def test_a_filled_segment_stays_whole_while_its_edges_are_seen():
     # a plain (trackless) panel: no track evidence, so only the proposal speaks. The first frames
-    # propose it whole, later ones only its two edges (about a quarter of it). (From frame 10 on
-    # a wall track at the panel's leading edge stays on the wall and counts as static evidence
-    # on the panel, which ends the hysteresis: the sequence stops before.)
-    frames = sequence(10, panel_tex=np.full((1024, 1024, 3), 128, np.uint8))
+    # propose it whole, later ones only its two edges (about a quarter of it). (From frame 8 on
+    # a track caught at the panel's leading edge, which moves under a pixel a frame against the
+    # camera's motion, passes for static within the verdict's allowance for the motion's error
+    # and counts as static evidence on the panel, which ends the hysteresis: the sequence stops
+    # before.)
+    frames = sequence(8, panel_tex=np.full((1024, 1024, 3), 128, np.uint8))
     props = [f.gt_dynamic.copy() if i < 3 else edges(f) for i, f in enumerate(frames)]
     later = range(4, len(frames))
     assert np.mean([f1(props[i], frames[i].gt_dynamic) for i in later]) < 0.5
@@ -193,6 +244,10 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     assert min(held) > 0.85  # memory keeps the mover masked while it pauses
     assert sum(d.counts["held"] for d in decisions[9:]) >= 8
     assert not decisions[-1].mask.any()  # ... and lets it go once it showed no motion for release_frames
+    # the carried mask's rim falls just outside the paused panel: the panel's own static tracks
+    # there are not static evidence beside it (beside_px), else they end the hold at once
+    rim = _run_guard(frames, props, release_frames=12, beside_px=0)
+    assert min(f1(rim[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) < 0.5
     # without memory the pause is lost once the tracks' 5-frame baseline no longer spans the motion
     plain = _run_guard(frames, props, memory=False)
     assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
@@ -241,7 +296,7 @@ def test_the_dense_check_releases_a_plain_static_object_a_segmenter_took_for_a_m
     dense = _run_guard(frames, props, semantic=props, dense_release=True)
     assert all(d.counts["dense_released"] == 0 for d in dense[:7])
     assert all(f1(d.mask, f.gt_dynamic) < 0.1 for d, f in zip(dense[7:], frames[7:]))
-    assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 6  # (on a frame where the tracks release it first, they do)
+    assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 5  # (on a frame where the tracks release it first, they do)
     # claimed by a motion detector (not a segmenter's class verdict alone), it is not the dense check's to release
     motion_claim = _run_guard(frames, props, dense_release=True)
     assert sum(d.counts["dense_released"] for d in motion_claim) == 0
