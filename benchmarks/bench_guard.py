@@ -6,12 +6,15 @@ and the guard's check (``guard``, semslam.guard), one thread for OpenCV and BLAS
 that takes the motion (``lk_vibe_rgbd``: its tracks and rigid motion, ``shared_motion``) gets
 it, as in the pipeline. Printed: the median and 90th percentile of each part and of their sum,
 in CPU milliseconds of the thread (``time.thread_time``: what a frame costs the core, whatever
-else the machine runs), the first ``--skip`` frames left out.
+else the machine runs), the first ``--skip`` frames left out; and the guard's mask: pixels per
+frame and the frames with any (on a static sequence, such as the 7-Scenes folders, every masked
+pixel is a false alarm), and, where the source has ground-truth poses, the mask-blind motion's
+frame-to-frame error against them.
 
 Examples::
 
     python benchmarks/bench_guard.py
-    python benchmarks/bench_guard.py --detectors lk_vibe,lk_vibe_rgbd --source ../shared/data/7scenes_000-099 --frames 60
+    python benchmarks/bench_guard.py --detectors lk_vibe,lk_vibe_rgbd --source ../shared/data/7scenes_000-099 --frames 100 --skip 0
 """
 
 from __future__ import annotations
@@ -57,12 +60,14 @@ def main(argv: list[str] | None = None) -> int:
     reg = Registry(get_plugin_manager(cfg.plugins))
     src = open_source(a.source, reg, cfg)
     frames = [src.frame(i) for i in range(min(a.frames, len(src)))]
-    rows = []
+    rows: list[list[str]] = []
+    errors: list[str] = []
     for dets in [d.split("+") for d in a.detectors.split(",") if d]:
         detectors = [reg.create("detector", d, cfg.component_options(d)) for d in dets]
         sharing = ["motion" in inspect.signature(d.detect).parameters for d in detectors]  # lk_vibe_rgbd takes the motion's tracks, as in the pipeline
         guard = MaskGuard(cfg.guard)
         parts: dict[str, list[float]] = {"detect": [], "motion": [], "guard": [], "total": []}
+        masked, step_err, last_gt = [], [], None
         for i, f in enumerate(frames):
             t0 = time.thread_time()
             m = guard.observe(f, f.gt_pose if f.gt_pose is not None else np.eye(4))
@@ -71,18 +76,30 @@ def main(argv: list[str] | None = None) -> int:
             for d, shares in zip(detectors, sharing):
                 mask |= d.detect(f.rgb, f.depth, f.intrinsics, m) if shares else d.detect(f.rgb, f.depth, f.intrinsics)
             t2 = time.thread_time()
-            guard.check(f, mask, m)
+            decision = guard.check(f, mask, m)
             t3 = time.thread_time()
             if i >= a.skip:
                 for k, v in (("motion", t1 - t0), ("detect", t2 - t1), ("guard", t3 - t2), ("total", t3 - t0)):
                     parts[k].append(v * 1e3)
+                masked.append(int(decision.mask.sum()))
+                if m.ok and last_gt is not None and f.gt_pose is not None:
+                    err = np.linalg.inv(np.linalg.inv(last_gt) @ f.gt_pose) @ m.T_prev_cur  # the estimated step against the true one
+                    step_err.append(float(np.linalg.norm(err[:3, 3])) * 1e3)
+            last_gt = f.gt_pose
         row = ["+".join(dets), f"{f.shape[1]}x{f.shape[0]}"]
         for k in ("detect", "motion", "guard", "total"):
             row.append(f"{statistics.median(parts[k]):.1f} / {_pct(parts[k], 0.9):.1f}")
+        row += [f"{statistics.mean(masked):.0f}", f"{sum(x > 0 for x in masked)} of {len(masked)}"]
         rows.append(row)
+        if step_err and not errors:
+            errors.append(
+                f"mask-blind motion against ground truth, translation error of the frame-to-frame step: median {statistics.median(step_err):.2f} mm, 90th percentile {_pct(step_err, 0.9):.2f} mm ({len(step_err)} steps)"
+            )
         print(f"# {'+'.join(dets)}: {len(parts['total'])} frames", file=sys.stderr, flush=True)
     print(f"## {src.description}: CPU ms per frame on one thread, median / 90th percentile\n")
-    print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "total"]))
+    print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "total", "masked px / frame", "frames masked"]))
+    for line in errors:
+        print(f"\n{line}")
     return 0
 
 
