@@ -146,13 +146,13 @@ class GuardOptions(_Model):
     segment_scale: float = Field(0.5, gt=0, le=1)  # ... and decide per segment at this fraction of that
     max_tracks: int = Field(300, ge=20)  # LK tracks followed from frame to frame
     inlier_px: float = Field(1.0, gt=0)  # a track is on the frame-to-frame camera motion within this reprojection error (processing px) ...
-    inlier_drift_m: float = Field(0.002, ge=0)  # ... plus the shift this error of the motion's translation gives a point at its depth (the tracks' verdict only; tuning set)
+    inlier_drift_m: float = Field(0.0, ge=0)  # ... plus the shift this error of the motion's translation gives a point at its depth (the tracks' verdict only; 0: off, as measured)
     inlier_abs_m: float = Field(0.03, ge=0)  # ... and within abs + rel * depth in 3D where both frames have depth
     inlier_rel: float = Field(0.03, ge=0)
     iterations: int = Field(100, ge=10)  # RANSAC hypotheses (3-point Kabsch)
     baseline: int = Field(5, ge=1)  # ... and on the motion over up to this many frames (a slow mover's drift adds up faster than the camera's error) ...
     baseline_px: float = Field(1.5, gt=0)  # ... within this reprojection error (processing px) ...
-    baseline_drift_m: float = Field(0.002, ge=0)  # ... plus the shift this much drift of the chained motion per frame gives a point at its depth (tuning set)
+    baseline_drift_m: float = Field(0.0, ge=0)  # ... plus the shift this much drift of the chained motion per frame gives a point at its depth (0: off, as measured)
     min_inliers: int = Field(12, ge=4)  # fewer supporting tracks: the motion is unknown, the mask goes unchecked by tracks
     step_abs_m: float = Field(0.03, ge=0)  # segments break at depth steps above abs + rel * depth
     step_rel: float = Field(0.03, ge=0)
@@ -176,7 +176,7 @@ class GuardOptions(_Model):
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     memory_out: bool = True  # the memory's carried pixels beside static evidence join the mask (false: they are only carried on); this and memory_depth: runs without a segmenter only
     memory_depth: float = Field(0.05, ge=0)  # ... except where the depth seen now is at most this fraction beyond the carried depth (the mover is still there; farther: it left; 0: all goes)
-    beside_px: int = Field(1, ge=0)  # static tracks count as beside the carried mask (and end its hold) only this far outside it (guard px; its rim may fall just outside)
+    beside_px: int = Field(0, ge=0)  # static tracks count as beside the carried mask (and end its hold) only this far outside it (guard px; its rim may fall just outside)
     lookahead: int | None = Field(
         None, ge=0, le=30
     )  # re-decide the first frames once this many later ones are checked (segments whose tracks then move, or that later masks carried back cover, are added); their odometry waits as long. 0: off. None: the odometry backend's own guard_lookahead (open3d and keyframe_graph 3, chosen on the tuning set, where they gain; kiss_icp and orbslam3 0: KISS-ICP loses)

@@ -41,10 +41,10 @@ class MotionOptions:
     max_level: int = 2  # LK pyramid levels above the base (2: up to ~20 processing px per frame)
     fb_max_px: float = 1.0  # forward-backward check (processing px)
     inlier_px: float = 1.0  # reprojection tolerance of a track under the frame-to-frame camera motion (processing px) ...
-    inlier_drift_m: float = 0.002  # ... plus the shift this error of the motion's translation gives a point at its depth (the tracks' verdict only; the fit uses inlier_px)
+    inlier_drift_m: float = 0.0  # ... plus the shift this error of the motion's translation gives a point at its depth (the tracks' verdict only; the fit uses inlier_px)
     baseline: int = 5  # tracks are also tested against the motion over up to this many frames (a slow mover's drift adds up faster than the camera's error)
     baseline_px: float = 1.5  # ... within this reprojection error (processing px) ...
-    baseline_drift_m: float = 0.002  # ... plus the shift that this much drift of the chained motion per frame gives a point at its depth (near surfaces show the chain's error most)
+    baseline_drift_m: float = 0.0  # ... plus the shift that this much drift of the chained motion per frame gives a point at its depth (near surfaces show the chain's error most)
     inlier_abs_m: float = 0.03  # ... and 3D tolerance where both frames have depth: abs + rel * depth
     inlier_rel: float = 0.03
     iterations: int = 100  # RANSAC hypotheses (scored preemptively: all on 64 tracks, the best 8 on all)

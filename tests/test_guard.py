@@ -217,12 +217,10 @@ def edges(frame: Frame, width_px: int = 12) -> np.ndarray:
 
 def test_a_filled_segment_stays_whole_while_its_edges_are_seen():
     # a plain (trackless) panel: no track evidence, so only the proposal speaks. The first frames
-    # propose it whole, later ones only its two edges (about a quarter of it). (From frame 8 on
-    # a track caught at the panel's leading edge, which moves under a pixel a frame against the
-    # camera's motion, passes for static within the verdict's allowance for the motion's error
-    # and counts as static evidence on the panel, which ends the hysteresis: the sequence stops
-    # before.)
-    frames = sequence(8, panel_tex=np.full((1024, 1024, 3), 128, np.uint8))
+    # propose it whole, later ones only its two edges (about a quarter of it). (From frame 10 on
+    # a wall track at the panel's leading edge stays on the wall and counts as static evidence
+    # on the panel, which ends the hysteresis: the sequence stops before.)
+    frames = sequence(10, panel_tex=np.full((1024, 1024, 3), 128, np.uint8))
     props = [f.gt_dynamic.copy() if i < 3 else edges(f) for i, f in enumerate(frames)]
     later = range(4, len(frames))
     assert np.mean([f1(props[i], frames[i].gt_dynamic) for i in later]) < 0.5
@@ -244,10 +242,14 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     assert min(held) > 0.85  # memory keeps the mover masked while it pauses
     assert sum(d.counts["held"] for d in decisions[9:]) >= 8
     assert not decisions[-1].mask.any()  # ... and lets it go once it showed no motion for release_frames
-    # the carried mask's rim falls just outside the paused panel: the panel's own static tracks
-    # there are not static evidence beside it (beside_px), else they end the hold at once
-    rim = _run_guard(frames, props, release_frames=12, beside_px=0)
+    # with the tracks' allowance for the motion's error the paused panel's own rim tracks pass
+    # for static; the carried mask's rim falls just outside the panel, so they end the hold at
+    # once unless static evidence must lie beside_px beyond the carried mask
+    allow = {"inlier_drift_m": 0.002, "baseline_drift_m": 0.002}
+    rim = _run_guard(frames, props, release_frames=12, **allow)
     assert min(f1(rim[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) < 0.5
+    beside = _run_guard(frames, props, release_frames=12, beside_px=1, **allow)
+    assert min(f1(beside[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) > 0.85
     # without memory the pause is lost once the tracks' 5-frame baseline no longer spans the motion
     plain = _run_guard(frames, props, memory=False)
     assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
@@ -296,7 +298,7 @@ def test_the_dense_check_releases_a_plain_static_object_a_segmenter_took_for_a_m
     dense = _run_guard(frames, props, semantic=props, dense_release=True)
     assert all(d.counts["dense_released"] == 0 for d in dense[:7])
     assert all(f1(d.mask, f.gt_dynamic) < 0.1 for d, f in zip(dense[7:], frames[7:]))
-    assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 5  # (on a frame where the tracks release it first, they do)
+    assert sum(d.counts["dense_released"] >= 1 for d in dense[7:]) >= 6  # (on a frame where the tracks release it first, they do)
     # claimed by a motion detector (not a segmenter's class verdict alone), it is not the dense check's to release
     motion_claim = _run_guard(frames, props, dense_release=True)
     assert sum(d.counts["dense_released"] for d in motion_claim) == 0
