@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from semslam.config import RunConfig
     from semslam.guard import MaskGuard
-    from semslam.pipeline import open_source
+    from semslam.pipeline import _motion_gap, open_source
     from semslam.registry import Registry, get_plugin_manager
 
     cv2.setNumThreads(1)
@@ -83,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                     parts[k].append(v * 1e3)
                 masked.append(int(decision.mask.sum()))
                 if m.ok and last_gt is not None and f.gt_pose is not None:
-                    err = np.linalg.inv(np.linalg.inv(last_gt) @ f.gt_pose) @ m.T_prev_cur  # the estimated step against the true one
-                    step_err.append(float(np.linalg.norm(err[:3, 3])) * 1e3)
+                    step_err.append(_motion_gap(last_gt, f.gt_pose, m.T_prev_cur)[0] * 1e3)  # the estimated step against the true one
             last_gt = f.gt_pose
         row = ["+".join(dets), f"{f.shape[1]}x{f.shape[0]}"]
         for k in ("detect", "motion", "guard", "total"):
