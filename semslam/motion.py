@@ -130,6 +130,12 @@ def lift(uv: np.ndarray, depth: np.ndarray, K: Intrinsics, dmin: float, dmax: fl
     return X, ok
 
 
+def _depth_tolerance(px: float, K: Intrinsics, drift_m: float, z: np.ndarray) -> float | np.ndarray:
+    """A reprojection tolerance of ``px`` pixels plus the shift that ``drift_m`` of error in the
+    camera's translation gives a point at depth ``z`` (``px`` alone when ``drift_m`` is 0)."""
+    return px + K.fx * drift_m / np.maximum(z, 1e-3) if drift_m > 0 else px
+
+
 def project(Y: np.ndarray, K: Intrinsics, z_min: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixel positions ``u, v`` of camera-frame points ``Y`` (``(..., 3)``) and whether each lies
     in front of the camera (``z > z_min``; the others are projected as if at ``z_min``)."""
@@ -344,7 +350,7 @@ class MotionTracker:
         Xp = np.matmul((X0[None, :, :] - t[:, None, :]).astype(np.float32), R.astype(np.float32))
         u, v, front = project(Xp, K)
         e2 = (u - uv1[None, :, 0]) ** 2 + (v - uv1[None, :, 1]) ** 2
-        tol_px = o.inlier_px + K.fx * drift / np.maximum(Xp[..., 2], 1e-3) if drift > 0 else o.inlier_px
+        tol_px = _depth_tolerance(o.inlier_px, K, drift, Xp[..., 2])
         good = (e2 < tol_px**2) & front & ok0[None]
         diff = Xp - X1[None].astype(np.float32)
         d3 = (diff * diff).sum(2)
@@ -398,6 +404,6 @@ class MotionTracker:
             u, v, front = project(Y, K)
             good = ok & front
             e2 = (u - uv[sel, 0]) ** 2 + (v - uv[sel, 1]) ** 2
-            tol = o.baseline_px + (K.fx * o.baseline_drift_m * (k + 1)) / np.maximum(Y[:, 2], 1e-3) if o.baseline_drift_m > 0 else o.baseline_px
+            tol = _depth_tolerance(o.baseline_px, K, o.baseline_drift_m * (k + 1), Y[:, 2])
             out[sel[good & (e2 > tol**2)]] = True
         return out
