@@ -1,11 +1,11 @@
-"""YOLACT speed: ms/frame and fps of the shipped small model on 640x480 frames, and of ResNet-50 at 550.
+"""YOLACT speed: ms/frame and fps of the shipped default model (or ``--weights``) on 640x480 frames, and of ResNet-50 at 550.
 
 Times the whole detector path (resize + normalise, network, decode, Fast NMS,
 mask assembly at full resolution) on synthetic frames. ResNet-50 runs with
 random weights (the official checkpoint is not shipped); its speed does not
 depend on the weights. On CUDA (when present) ResNet-50 is also timed in fp16.
 
-    python benchmarks/bench_yolact.py [--frames 30] [--threads N] [--skip-resnet] [--official]
+    python benchmarks/bench_yolact.py [--frames 30] [--threads N] [--skip-resnet] [--official] [--input-size N ...] [--precision P ...]
 
 The detector path is the default fast one (batch norms folded, channels-last, masks upsampled
 inside their boxes: ``DetectOptions.fast``); ``--official`` times the official arithmetic
@@ -18,7 +18,10 @@ person mask F1: the pixels of the union of the person detections scoring at leas
 ``--f1-score`` (default 0.4, the detector's ``moving_min_score``) against the union of the
 ground-truth people, summed over the set. ``--target`` names the figure both must reach
 (default 0.7). ``--input-size N`` (repeatable; also with ``--real``) runs every model at that square input
-instead of its own (the detector's ``input_size`` option). Timing is skipped unless ``--speed`` is given too.
+instead of its own (the detector's ``input_size`` option); ``--precision P`` (repeatable: auto, fp32,
+bf16) runs the network in that arithmetic (the detector's ``precision`` option; default auto, as
+the detector: bf16 on a CPU with native bfloat16, else fp32). Timing is skipped unless ``--speed``
+is given too.
 
 With ``--real DIR`` (a real TUM-layout sequence with ground-truth poses and no masks, e.g.
 ``bonn_crowd_830-909``) it prints per model the person detections per frame (score at least
@@ -37,6 +40,7 @@ import argparse
 import json
 import platform
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,32 +81,47 @@ def time_predictor(pred: Predictor, images: list[np.ndarray], n: int, warmup: in
     return {"ms_per_frame_median": round(ms, 2), "ms_per_frame_mean": round(1000 * float(np.mean(times)), 2), "fps": round(1000 / ms, 1), "frames": n, "detections_per_frame": round(dets / n, 1)}
 
 
-def _models(weights: list[str], input_sizes: list[int] | None):
-    """Each weights file loaded at each of ``input_sizes`` (default: its own input), with its name
-    for the tables (the input added when sizes are given)."""
+def _models(weights: list[str], input_sizes: list[int] | None, precisions: list[str] | None = None):
+    """Each weights file loaded at each of ``input_sizes`` (default: its own input) and run in each
+    of ``precisions`` (default: auto): (name for the tables, the input and the arithmetic added
+    when several are asked for, model, precision resolved for its device)."""
+    from semslam_plugins.yolact.detect import resolve_precision
+
     for w in weights:
         for size in input_sizes or [None]:
             model = load_weights(w, input_size=size)
-            yield (Path(w).name if not input_sizes else f"{Path(w).name} @ {model.arch.input_size}"), model
+            for prec in precisions or ["auto"]:
+                arith = resolve_precision(prec, next(model.parameters()).device)
+                name = Path(w).name + (f" @ {model.arch.input_size}" if input_sizes else "") + (f" {arith}" if precisions and len(precisions) > 1 else "")
+                yield name, model, arith
 
 
-def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target: float = 0.7, input_sizes: list[int] | None = None) -> dict:
+def accuracy(weights: list[str], sets: list[str], f1_score: float = 0.4, target: float = 0.7, input_sizes: list[int] | None = None, precisions: list[str] | None = None) -> dict:
     """Person mask AP50 and pixel F1 of each weights file on each COCO folder, at each of
     ``input_sizes`` (default: the file's own input); prints a table."""
     from semslam_plugins.yolact.evaluate import F1_THRESHOLDS, eval_options, evaluate
 
     out: dict = {}
     print(f"{'set':<28} {'model':<36} {'people':>6} {'mask AP50':>9} {'mask F1':>8}  target {target:g}")
-    for name, model in _models(weights, input_sizes):
+    for name, model, arith in _models(weights, input_sizes, precisions):
         for d in sets:
-            m = evaluate(model, d, opts=eval_options(model), f1_thresholds=tuple(sorted({*F1_THRESHOLDS, f1_score})))
+            m = evaluate(model, d, opts=eval_options(model, precision=arith), f1_thresholds=tuple(sorted({*F1_THRESHOLDS, f1_score})))
             person = m["mask"]["per_class"].get("person") or {}
             ap50 = person.get("AP50")
             f1s = m["pixel_f1"].get("person", {})
             key = f"{f1_score:g}"
             f1 = f1s.get(key, {}).get("f1")
             ok = ap50 is not None and f1 is not None and ap50 >= target and f1 >= target
-            row = {"people": person.get("instances", 0), "person_mask_AP50": ap50, "person_mask_F1": f1, "f1_score_threshold": f1_score, "pixel_f1": f1s, "meets_target": ok}
+            row = {
+                "input_size": model.arch.input_size,
+                "precision": arith,
+                "people": person.get("instances", 0),
+                "person_mask_AP50": ap50,
+                "person_mask_F1": f1,
+                "f1_score_threshold": f1_score,
+                "pixel_f1": f1s,
+                "meets_target": ok,
+            }
             out.setdefault(Path(d).name, {})[name] = row
             fa = "-" if ap50 is None else f"{ap50:.3f}"
             ff = "-" if f1 is None else f"{f1:.3f}"
@@ -131,7 +150,17 @@ def static_pixels(frames: list, i: int, gap: int, abs_m: float = 0.04, rel: floa
     return static & known, known
 
 
-def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min_score: float = 0.4, static_share: float = 0.8, sheet: str | None = None, input_sizes: list[int] | None = None) -> dict:
+def real_people(
+    weights: list[str],
+    folder: str,
+    frames: int,
+    gap: int = 10,
+    min_score: float = 0.4,
+    static_share: float = 0.8,
+    sheet: str | None = None,
+    input_sizes: list[int] | None = None,
+    precisions: list[str] | None = None,
+) -> dict:
     """Person detections on a real sequence with ground-truth poses and no masks (``bonn_crowd_830-909``):
     per frame, how many person detections score at least ``min_score``, and how many of those lie
     on static structure (at least ``static_share`` of their pixels with known depth pass
@@ -150,8 +179,8 @@ def real_people(weights: list[str], folder: str, frames: int, gap: int = 10, min
     out: dict = {}
     print(f"{'model':<36} {'frames':>6} {'people/frame':>12} {'on static/frame':>15} {'static share of person px':>26}")
     tiles = []
-    for name, model in _models(weights, input_sizes):
-        o = eval_options(model)
+    for name, model, arith in _models(weights, input_sizes, precisions):
+        o = eval_options(model, precision=arith)
         o.score_threshold = min_score
         pred = Predictor(model, o)
         person = model.arch.class_names.index("person")
@@ -197,6 +226,7 @@ def main() -> None:
     ap.add_argument("--f1-score", type=float, default=0.4, help="with --accuracy: the score threshold of the person mask F1")
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
     ap.add_argument("--input-size", action="append", type=int, default=[], metavar="N", help="with --accuracy or --real: run each model at this square input instead of its own (repeatable)")
+    ap.add_argument("--precision", action="append", default=[], choices=["auto", "fp32", "bf16", "fp16"], help="the network's arithmetic (repeatable; default auto, as the detector)")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
     ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
     ap.add_argument("--real", metavar="DIR", help="a real TUM-layout sequence with ground-truth poses and no masks: person detections per frame, and how many lie on static structure")
@@ -206,20 +236,28 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.real:
-        print(json.dumps({"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet, input_sizes=args.input_size)}, indent=2))
+        print(
+            json.dumps(
+                {"real": real_people([args.weights, *args.compare], args.real, args.real_frames, min_score=args.f1_score, sheet=args.sheet, input_sizes=args.input_size, precisions=args.precision)},
+                indent=2,
+            )
+        )
         return
     if args.accuracy:
-        acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target, args.input_size)
+        acc = accuracy([args.weights, *args.compare], args.accuracy, args.f1_score, args.target, args.input_size, args.precision)
         if not args.speed:
             print(json.dumps({"accuracy": acc}, indent=2))
             return
     images = frames(args.frames)
     report: dict = {"torch": torch.__version__, "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(), "frame": "640x480", "fast": not args.official}
 
-    small = load_weights(args.weights)
     opts = DetectOptions(score_threshold=0.15, top_k=30, fast=not args.official)  # the detector plugin's defaults
-    report["small_cpu"] = {"input": small.arch.input_size, "params_M": round(count_parameters(small) / 1e6, 2), **time_predictor(Predictor(small, opts), images, args.frames)}
-    print(f"small  @ {small.arch.input_size}  CPU : {report['small_cpu']['ms_per_frame_median']:7.1f} ms/frame  {report['small_cpu']['fps']:6.1f} fps")
+    report["cpu"] = []
+    for name, model, arith in _models([args.weights], args.input_size, args.precision):
+        o = replace(opts, precision=arith)
+        row = {"weights": name, "input": model.arch.input_size, "precision": arith, "params_M": round(count_parameters(model) / 1e6, 2), **time_predictor(Predictor(model, o), images, args.frames)}
+        report["cpu"].append(row)
+        print(f"{Path(args.weights).name} @ {row['input']} {arith} CPU : {row['ms_per_frame_median']:7.1f} ms/frame  {row['fps']:6.1f} fps")
 
     if not args.skip_resnet:
         torch.manual_seed(0)

@@ -365,7 +365,8 @@ def test_every_shipped_weights_file_loads_and_carries_its_record():
     for f in files:
         model = load_weights(f)
         meta = model.meta
-        assert model.arch.input_size in (256, 320) and model.arch.num_classes == 10, f  # 9 classes and background
+        assert model.arch.input_size == meta.get("input_size", meta["options"]["size"]) and model.arch.num_classes == 10, f  # 9 classes and background
+        assert meta["options"]["size"] in (256, 320), f  # the training input
         assert meta["validation"]["mask"]["AP50"] > 0.3 and 0 < meta["mask_threshold"] < 1, f
         text = json.dumps(meta)
         assert not any(p in text for p in ("/tmp/", "/work/", "/home/", "/root/")), (f, text)  # no machine's folders
@@ -506,6 +507,31 @@ def test_mask_threshold_travels_with_the_weights(tmp_path):
 
     assert YolactDetector({"weights": str(path), "device": "cpu"}).predictor.opts.mask_threshold == 0.3
     assert YolactDetector({"weights": str(path), "device": "cpu", "mask_threshold": 0.6}).predictor.opts.mask_threshold == 0.6
+
+
+def test_the_input_to_run_at_travels_with_the_weights(tmp_path):
+    from typer.testing import CliRunner
+
+    from semslam.apps.cli import app
+    from semslam_plugins.yolact import YolactDetector
+
+    torch.manual_seed(0)
+    m = Yolact(make_arch("small", input_size=128))
+    m.init_weights()
+    trained = save_weights(m, tmp_path / "w.pt", half=True, meta={"options": {"size": 128}})
+    assert load_weights(trained).arch.input_size == 128  # no record: the training input
+    r = CliRunner().invoke(app, ["yolact", "export", str(trained), str(tmp_path / "at160.pt"), "--input-size", "160"])
+    assert r.exit_code == 0, r.output
+    assert load_weights(tmp_path / "at160.pt").arch.input_size == 160
+    assert load_weights(tmp_path / "at160.pt", input_size=192).arch.input_size == 192  # the option wins
+    assert YolactDetector({"weights": str(tmp_path / "at160.pt"), "device": "cpu", "worker": False}).predictor.size == 160
+    saved = torch.load(tmp_path / "at160.pt", weights_only=False)
+    assert saved["arch"]["input_size"] == 128 and saved["meta"]["input_size"] == 160  # the architecture stays the trained one
+    r = CliRunner().invoke(app, ["yolact", "export", str(tmp_path / "at160.pt"), str(tmp_path / "again.pt")])  # exported again: kept
+    assert r.exit_code == 0 and torch.load(tmp_path / "again.pt", weights_only=False)["arch"]["input_size"] == 128
+    assert load_weights(tmp_path / "again.pt").arch.input_size == 160
+    r = CliRunner().invoke(app, ["yolact", "info", str(tmp_path / "at160.pt")])
+    assert r.exit_code == 0 and "input 160x160 (trained at 128)" in r.output, r.output
 
 
 def test_mask_threshold_options_are_checked_before_any_file_is_read(tmp_path):
@@ -675,6 +701,54 @@ def test_fast_inference_gives_the_official_detections_on_real_frames(unseen_fram
 
     plain = YolactDetector({"device": "cpu", "fast": False})  # the detector's option
     assert plain.predictor.net is plain.model and shipped_detector.predictor.net is not shipped_detector.model
+
+
+def _mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum()) / max(float((a | b).sum()), 1.0)
+
+
+def test_bf16_inference_finds_the_float32_detections(unseen_frames, shipped_detector, seven_scenes):
+    from semslam_plugins.yolact.detect import DetectOptions, Predictor
+
+    model = shipped_detector.model
+    f32 = Predictor(model, DetectOptions(score_threshold=0.15))
+    bf16 = Predictor(model, DetectOptions(score_threshold=0.15, precision="bf16"))
+    assert bf16.precision == "bf16" and all(p.dtype == torch.bfloat16 for p in bf16.net.parameters())
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # the model is left as it is
+    real = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in sorted((seven_scenes / "rgb").iterdir())[:60:30]]
+    ious = []
+    for rgb in [f.rgb for f in unseen_frames[:4]] + real:
+        a, b = f32(rgb), bf16(rgb)
+        assert b.masks.dtype == bool and b.scores.dtype == np.float32 and b.boxes.dtype == np.int64
+        for k in np.flatnonzero(a.scores >= 0.4):  # every confident float32 detection, found again
+            same = [j for j in range(len(b)) if b.classes[j] == a.classes[k]]
+            best = max(same, key=lambda j: _mask_iou(a.masks[k], b.masks[j]), default=None)
+            assert best is not None, (k, a.scores[k])
+            ious.append(_mask_iou(a.masks[k], b.masks[best]))
+            assert ious[-1] > 0.8 and abs(float(b.scores[best]) - float(a.scores[k])) < 0.06, (k, a.scores[k], b.scores[best], ious[-1])
+    # measured: 0.84-1.0, mean 0.98, on synthetic, 7-Scenes and Bonn frames
+    assert len(ious) >= 5 and np.mean(ious) > 0.95, ious
+
+
+def test_precision_options(monkeypatch):
+    from semslam.errors import ConfigError
+    from semslam_plugins.yolact import YolactDetector, detect
+
+    assert detect.resolve_precision("auto", "cuda") == "fp16"
+    assert detect.resolve_precision("fp32", "cpu") == "fp32" and detect.resolve_precision("bf16", "cpu") == "bf16"
+    monkeypatch.setattr(detect, "native_bf16_cpu", lambda: False)
+    assert detect.resolve_precision("auto", "cpu") == "fp32"  # emulated bf16 is slower than fp32
+    monkeypatch.setattr(detect, "native_bf16_cpu", lambda: True)
+    assert detect.resolve_precision("auto", "cpu") == "bf16"
+    with pytest.raises(ValueError, match="CUDA only"):
+        detect.resolve_precision("fp16", "cpu")
+    with pytest.raises(ValueError, match="fp8"):
+        detect.resolve_precision("fp8", "cpu")
+    with pytest.raises(ConfigError, match="precision"):
+        YolactDetector({"precision": "fp8"})
+    det = YolactDetector({"device": "cpu", "precision": "bf16", "worker": False})
+    assert det.predictor.precision == "bf16"
+    assert det.semslam_metrics(None)["yolact"]["precision"] == "bf16"
 
 
 def test_eval_on_the_training_split_takes_exactly_its_images(tmp_path):

@@ -75,6 +75,7 @@ class YolactConfig(BaseModel):
     input_size: int | None = Field(None, ge=64)  # network input override (default: the model's)
     threads: int | None = Field(None, ge=1)  # torch CPU threads (process-wide; default: 1 with the worker on a CPU, which leaves the other cores to the rest of the frame; torch's choice without it)
     mask_threshold: float | None = Field(None, gt=0.0, lt=1.0)  # binarise masks above this (default: the weights file's, else 0.5)
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"  # network arithmetic; auto: fp16 on CUDA, bf16 on a CPU with AVX512-BF16 / AMX, else (and with fast false) fp32
     fast: bool = True  # batch norms folded, channels-last, masks upsampled inside their boxes (the same detections up to float rounding; false: the official arithmetic bit for bit)
     worker: bool = True  # segment each frame on a worker thread as it is read, overlapping the other stages (false: in semslam_segment)
     worker_ahead: int = Field(8, ge=1)  # at most this many frames handed to the worker and not yet taken; later ones are segmented on the spot
@@ -89,7 +90,7 @@ class YolactDetector:
     def __init__(self, options: dict) -> None:
         import torch
 
-        from semslam_plugins.yolact.detect import DetectOptions, Predictor, model_mask_threshold
+        from semslam_plugins.yolact.detect import DetectOptions, Predictor, model_mask_threshold, resolve_precision
         from semslam_plugins.yolact.train import pick_device
         from semslam_plugins.yolact.weights import load_weights
 
@@ -107,9 +108,9 @@ class YolactDetector:
             top_k=self.cfg.top_k,
             mask_threshold=model_mask_threshold(self.model, self.cfg.mask_threshold),
             fast=self.cfg.fast,
+            precision="fp32" if self.cfg.precision == "auto" and not self.cfg.fast else resolve_precision(self.cfg.precision, self.device),
         )
         self.predictor = Predictor(self.model, opts)
-        self._half = self.device.type == "cuda"
         self.class_names = list(self.model.arch.class_names)
         self.class_ids = [self._semslam_id(i, n) for i, n in enumerate(self.class_names)]
         self.moving = {n.lower() for n in self.cfg.moving_classes}
@@ -121,7 +122,7 @@ class YolactDetector:
         self._closed = False  # after semslam_run_end: no frame is handed over any more
         self.compute_ms = 0.0  # the network's time over the frames segmented (worker or not)
         self.frames_segmented = 0
-        log.info("yolact: %s on %s, %d classes", self.weights, self.device, len(self.class_names))
+        log.info("yolact: %s on %s (%s, input %d), %d classes", self.weights, self.device, opts.precision, self.model.arch.input_size, len(self.class_names))
 
     @staticmethod
     def _semslam_id(index: int, name: str) -> int:
@@ -147,13 +148,7 @@ class YolactDetector:
         """Run the network on ``frame`` (on the calling thread)."""
         t = time.perf_counter()
         with self._model_lock:
-            if self._half:
-                import torch
-
-                with torch.autocast("cuda", dtype=torch.float16):
-                    det = self.predictor(frame.rgb)
-            else:
-                det = self.predictor(frame.rgb)
+            det = self.predictor(frame.rgb)
         out = []
         for k in range(len(det)):
             ci = int(det.classes[k])
@@ -229,7 +224,15 @@ class YolactDetector:
     @hookimpl
     def semslam_metrics(self, run) -> dict:
         n = self.frames_segmented
-        return {"yolact": {"worker": self.cfg.worker, "network_ms_per_frame": round(self.compute_ms / n, 2) if n else None, "frames_segmented": n}}
+        return {
+            "yolact": {
+                "worker": self.cfg.worker,
+                "precision": self.predictor.precision,
+                "input_size": self.model.arch.input_size,
+                "network_ms_per_frame": round(self.compute_ms / n, 2) if n else None,
+                "frames_segmented": n,
+            }
+        }
 
     @hookimpl
     def semslam_segment(self, frame, ctx) -> list[Instance]:

@@ -43,6 +43,15 @@ def _preprocessing(value: Optional[str]) -> Optional[str]:
     return value
 
 
+def _precision(value: str) -> str:
+    """auto or one of the detector's precisions (checked before any file is read)."""
+    from semslam_plugins.yolact.detect import PRECISIONS
+
+    if value != "auto" and value not in PRECISIONS:
+        raise typer.BadParameter(f"{value!r}: expected auto or one of {', '.join(PRECISIONS)}")
+    return value
+
+
 def _open_unit(value: Optional[float]) -> Optional[float]:
     """A threshold strictly between 0 and 1 (checked before any file is read)."""
     if value is not None and not 0.0 < value < 1.0:
@@ -197,6 +206,9 @@ def evaluate_cmd(
     split: str = typer.Option("all", "--split", callback=_split_name, help="all | val | train: the images of the training's split by scene (85/15, as `semslam yolact train` with --seed)"),
     seed: int = typer.Option(0, "--seed", help="with --split: the split seed the training used"),
     input_size: Optional[int] = typer.Option(None, "--input-size", min=64, help="square network input (default: the weights file's; the detector's input_size option)"),
+    precision: str = typer.Option(
+        "auto", "--precision", callback=_precision, help="the network's arithmetic: auto (as the detector: fp16 on CUDA, bf16 on a CPU with native bfloat16, else fp32), fp32, bf16, fp16"
+    ),
 ) -> None:
     """Mask / box AP (COCOeval), per class, and a precision-recall curve over confidence thresholds."""
     from semslam_plugins.yolact.evaluate import eval_options, evaluate
@@ -218,8 +230,8 @@ def evaluate_cmd(
                 raise EvaluationError(f"{data_dir}: the {split} split is empty (one scene, or no scene names in annotations.json)")
         model = load_weights(weights, pick_device(device), input_size)
         with console.status("evaluating") as status:
-            m = evaluate(model, data_dir, out, indices=indices, opts=eval_options(model, score_threshold, mask_threshold, preprocess), progress=lambda i, n: status.update(f"image {i}/{n}"))
-    t = Table(title=f"{weights.name} on {data_dir}")
+            m = evaluate(model, data_dir, out, indices=indices, opts=eval_options(model, score_threshold, mask_threshold, preprocess, precision), progress=lambda i, n: status.update(f"image {i}/{n}"))
+    t = Table(title=f"{weights.name} on {data_dir} (input {m['input_size']}, {m['precision']})")
     for col in ("class", "instances", "mask AP", "mask AP50", "box AP", "box AP50"):
         t.add_column(col)
 
@@ -242,6 +254,7 @@ def export(
     half: bool = typer.Option(True, "--half/--full", help="store fp16 tensors"),
     metrics: Optional[Path] = typer.Option(None, "--metrics", help="an eval metrics.json to record in the file"),
     mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", callback=_open_unit, help="record this mask threshold as the model's own (chosen on validation data)"),
+    input_size: Optional[int] = typer.Option(None, "--input-size", min=64, help="record this square input as the one the model runs at (chosen on validation data; default: its training input)"),
 ) -> None:
     """Write compact inference weights (no training-only head, fp16 by default)."""
     import torch
@@ -259,11 +272,15 @@ def export(
         else:
             model = load_weights(checkpoint)
             meta = dict(getattr(model, "meta", {}))
+            if isinstance(obj.get("arch"), dict):  # the file's own architecture, not the input it records to run at
+                model.arch.input_size = int(obj["arch"]["input_size"])
     opts = meta.get("options")
     if isinstance(opts, dict):  # a shipped file names the files it started from, not where they lay
         meta["options"] = {k: Path(v).name if k in ("init", "resume", "backbone_weights") and isinstance(v, str) and v else v for k, v in opts.items()}
     if mask_threshold is not None:
         meta["mask_threshold"] = float(mask_threshold)
+    if input_size is not None:
+        meta["input_size"] = int(input_size)
     if metrics is not None:
         m = json.loads(metrics.read_text())
         meta["validation"] = {"images": m.get("images"), "mask": {k: v for k, v in m["mask"].items()}, "box": {k: v for k, v in m["box"].items()}}
@@ -283,7 +300,9 @@ def info(weights: Path = typer.Argument(..., help="weights file")) -> None:
     a = model.arch
     console.print(f"[bold]{weights}[/] ({weights.stat().st_size / 1e6:.1f} MB)")
     console.print(f"variant {a.variant}: {a.block} blocks {a.layers}, widths {a.widths}, FPN {a.fpn_channels}, protonet {a.proto_channels} -> {a.num_prototypes} prototypes")
-    console.print(f"input {a.input_size}x{a.input_size}, {count_parameters(model) / 1e6:.2f} M parameters (inference)")
+    trained = dict(dict(getattr(model, "meta", {}) or {}).get("options") or {}).get("size")
+    at = f" (trained at {trained})" if trained and int(trained) != a.input_size else ""
+    console.print(f"input {a.input_size}x{a.input_size}{at}, {count_parameters(model) / 1e6:.2f} M parameters (inference)")
     console.print(f"{len(a.class_names)} classes: {', '.join(a.class_names)}")
     meta = getattr(model, "meta", {})
     if meta:

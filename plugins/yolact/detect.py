@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import cv2
@@ -77,6 +78,37 @@ class DetectOptions:
     float_boxes: bool = False  # boxes as float pixels instead of the official integers (truncated)
     preprocess: str | None = None  # "official" or "cv2"; None: the model's own (see model_preprocessing)
     fast: bool = True  # a copy of the network with batch norms folded, channels-last (model.inference_network), masks upsampled inside their boxes only (the same detections up to float rounding); False: the official arithmetic bit for bit
+    precision: str = "fp32"  # the network's arithmetic, one of PRECISIONS (resolve_precision turns "auto" into one for a device)
+
+
+#: the network's arithmetic: ``fp32`` the weights' own dtype; ``bf16`` the network in bfloat16
+#: (the postprocess stays float32); ``fp16`` CUDA autocast to float16
+PRECISIONS = ("fp32", "bf16", "fp16")
+
+
+def native_bf16_cpu() -> bool:
+    """Whether this CPU does bfloat16 arithmetic in hardware (AVX512-BF16 or AMX tiles).
+
+    There oneDNN runs the network's bfloat16 convolutions about twice as fast as float32 ones;
+    elsewhere it emulates them, slower than float32.
+    """
+    probes = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(bool(f()) for f in probes if f is not None)
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> str:
+    """The arithmetic to run on ``device``: ``precision`` itself, or for ``auto`` fp16 on CUDA,
+    bf16 on a CPU with native bfloat16 (:func:`native_bf16_cpu`), fp32 on any other CPU."""
+    kind = torch.device(device).type
+    if precision == "auto":
+        if kind == "cuda":
+            return "fp16"
+        return "bf16" if kind == "cpu" and native_bf16_cpu() else "fp32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}")
+    if precision == "fp16" and kind != "cuda":
+        raise ValueError(f"precision fp16 runs on CUDA only (device {kind}); on a CPU use bf16 or fp32")
+    return precision
 
 
 def model_mask_threshold(model: Yolact, given: float | None = None) -> float:
@@ -191,7 +223,10 @@ class Predictor:
 
     With ``opts.fast`` (the default) the network run is :func:`inference_network`'s copy of the
     model (batch norms folded, channels-last: about a fifth less time on a CPU, the same
-    detections up to float rounding); ``model`` is left as it is.
+    detections up to float rounding); ``model`` is left as it is. ``opts.precision`` ``bf16``
+    runs a bfloat16 copy of that network (half the time on a CPU with native bfloat16, the
+    person mask AP50 of the shipped model within 0.002 of float32 on its validation split),
+    ``fp16`` the network under CUDA autocast; the postprocess is float32 either way.
     """
 
     def __init__(self, model: Yolact, opts: DetectOptions | None = None) -> None:
@@ -199,14 +234,22 @@ class Predictor:
         self.opts = opts or DetectOptions()
         first = next(model.parameters())
         self.device, self.dtype = first.device, first.dtype
-        self.net = inference_network(model) if self.opts.fast else self.model
+        self.precision = resolve_precision(self.opts.precision, self.device)
+        if self.precision == "bf16":
+            self.dtype = torch.bfloat16
+        self.net = inference_network(model, self.dtype) if self.opts.fast else (self.model if self.dtype == first.dtype else copy.deepcopy(model).to(self.dtype))
         self.memory_format = torch.channels_last if self.opts.fast else torch.contiguous_format
         self.size = model.arch.input_size
         self.preprocessing = model_preprocessing(model, self.opts.preprocess)
 
     def _forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         x = x.to(self.device, self.dtype).contiguous(memory_format=self.memory_format)
-        return {k: v.float() for k, v in self.net(x).items()}
+        if self.precision == "fp16":
+            with torch.autocast(self.device.type, dtype=torch.float16):
+                out = self.net(x)
+        else:
+            out = self.net(x)
+        return {k: v.float() for k, v in out.items()}
 
     @torch.no_grad()
     def __call__(self, rgb: np.ndarray) -> Detections:

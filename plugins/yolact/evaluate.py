@@ -24,7 +24,7 @@ from pycocotools.cocoeval import COCOeval
 
 from semslam import EvaluationError
 from semslam_plugins.yolact.data import CocoIndex, load_image
-from semslam_plugins.yolact.detect import Detections, DetectOptions, Predictor, model_mask_threshold
+from semslam_plugins.yolact.detect import Detections, DetectOptions, Predictor, model_mask_threshold, resolve_precision
 from semslam_plugins.yolact.model import Yolact
 
 log = logging.getLogger(__name__)
@@ -213,10 +213,12 @@ def plot_pr(curves: dict[str, list[dict[str, float]]], names: dict[str, str], pa
     return path
 
 
-def eval_options(model: Yolact, score_threshold: float = 0.0, mask_threshold: float | None = None, preprocess: str | None = None) -> DetectOptions:
+def eval_options(model: Yolact, score_threshold: float = 0.0, mask_threshold: float | None = None, preprocess: str | None = None, precision: str = "fp32") -> DetectOptions:
     """Detection options for AP: candidates above 0.05, at most 50 per image, the model's own
-    mask threshold and preprocessing unless ``mask_threshold`` / ``preprocess`` are given."""
-    return DetectOptions(conf_threshold=0.05, score_threshold=score_threshold, top_k=50, mask_threshold=model_mask_threshold(model, mask_threshold), preprocess=preprocess)
+    mask threshold and preprocessing unless ``mask_threshold`` / ``preprocess`` are given, the
+    network in ``precision`` (``auto`` as the detector: :func:`~.detect.resolve_precision`)."""
+    precision = resolve_precision(precision, next(model.parameters()).device)
+    return DetectOptions(conf_threshold=0.05, score_threshold=score_threshold, top_k=50, mask_threshold=model_mask_threshold(model, mask_threshold), preprocess=preprocess, precision=precision)
 
 
 def evaluate(
@@ -252,6 +254,7 @@ def evaluate(
     metrics = {
         "images": len(idx),
         "input_size": model.arch.input_size,
+        "precision": opts.precision,
         "instances": len(coco["annotations"]),
         "detections": len(results),
         "mask": _cocoeval(gt, results, "segm", cat_ids, index.class_names),

@@ -315,13 +315,13 @@ def fold_batchnorm(model: nn.Module) -> int:
     return n
 
 
-def inference_network(model: Yolact) -> Yolact:
+def inference_network(model: Yolact, dtype: torch.dtype | None = None) -> Yolact:
     """A copy of ``model`` for inference: batch norms folded (:func:`fold_batchnorm`), weights
-    in channels-last memory order (the layout oneDNN and cuDNN convolve fastest), eval mode.
-    The model itself is left as it is."""
+    in channels-last memory order (the layout oneDNN and cuDNN convolve fastest), eval mode, in
+    ``dtype`` (default: the model's). The model itself is left as it is."""
     import copy
 
-    dtype = next(model.parameters()).dtype
+    dtype = dtype or next(model.parameters()).dtype
     net = copy.deepcopy(model).eval().float()  # folded in float32 even for a half model
     fold_batchnorm(net)
     return net.to(dtype=dtype, memory_format=torch.channels_last)

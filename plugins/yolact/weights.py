@@ -143,15 +143,18 @@ def state_dict_of(obj: dict[str, Any], source: str) -> dict[str, torch.Tensor]:
 def load_weights(path: str | Path, device: str | torch.device = "cpu", input_size: int | None = None) -> Yolact:
     """Build the network a weights file describes, load it strictly, and return it in eval mode.
 
-    :param input_size: overrides the network input size (default: the file's, 550 for official files).
+    :param input_size: overrides the network input size (default: the file's: the input it
+        records as the one to run at, ``meta["input_size"]``, chosen on validation data, else its
+        training input; 550 for official files).
     """
     p = Path(path)
     obj = read_file(p)
     state = state_dict_of(obj, str(p))
     if obj.get("format") == FORMAT:
         arch = YolactArch.from_dict(obj["arch"])
-        if input_size:
-            arch.input_size = int(input_size)
+        run_at = input_size or dict(obj.get("meta") or {}).get("input_size")
+        if run_at:
+            arch.input_size = int(run_at)
     else:
         arch = infer_arch(state, input_size)
     model = Yolact(arch)

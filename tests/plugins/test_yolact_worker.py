@@ -14,6 +14,7 @@ from semslam.errors import PluginError
 from semslam.pipeline import Pipeline
 from semslam.sim import SyntheticSequence
 from semslam_plugins.yolact import YolactDetector
+from semslam_plugins.yolact.detect import resolve_precision
 
 SIZE = {"width": 320, "height": 240}
 
@@ -67,7 +68,8 @@ def test_the_worker_gives_the_instances_of_the_synchronous_path(tmp_path):
         pipe, grab = _pipeline(tmp_path, worker)
         summary = pipe.run()
         runs[worker] = grab.instances
-        assert summary.metrics["yolact"] == {"worker": worker, "network_ms_per_frame": summary.metrics["yolact"]["network_ms_per_frame"], "frames_segmented": 5}
+        want = {"worker": worker, "precision": resolve_precision("auto", "cpu"), "input_size": 320, "frames_segmented": 5}
+        assert summary.metrics["yolact"] == {**want, "network_ms_per_frame": summary.metrics["yolact"]["network_ms_per_frame"]}
         assert not worker_threads()  # shut down at run end
     assert len(runs[True]) == 5 and any(runs[True])
     assert all(same(a, b) for a, b in zip(runs[True], runs[False]))
