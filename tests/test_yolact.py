@@ -314,6 +314,24 @@ def test_short_training_lowers_the_loss_and_resumes(tmp_path):
     assert meta["epochs"] == 6 and meta["mask_threshold"] == 0.4 and meta["options"]["init"] == "previous.pt"
 
 
+def test_bf16_training_lowers_the_loss(tmp_path):
+    from semslam_plugins.yolact.train import TrainOptions, train
+
+    data = make_toy_set(tmp_path / "toy")
+    out = tmp_path / "run"
+    opts = dict(size=128, batch=4, workers=0, warmup_iters=5, log_every=100, lr=3e-3, precision="bf16")
+    train(data, out, TrainOptions(epochs=1, **opts))
+    loss_1 = _fixed_set_loss(out / "model.pt", data)  # float32, as every validation
+    train(data, out, TrainOptions(epochs=6, resume=True, **opts))
+    loss_6 = _fixed_set_loss(out / "model.pt", data)
+    assert loss_6 < 0.8 * loss_1, (loss_1, loss_6)
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    assert ckpt["options"]["precision"] == "bf16" and all(v.dtype == torch.float32 for v in ckpt["model"].values() if v.is_floating_point())
+    with pytest.raises(PluginError, match="fp32 or bf16"):
+        train(data, tmp_path / "fp16", TrainOptions(epochs=1, precision="fp16", **{k: v for k, v in opts.items() if k != "precision"}))
+    assert not (tmp_path / "fp16").exists()  # refused before anything was written
+
+
 def test_augmentation_keeps_masks_and_boxes_consistent():
     from semslam_plugins.yolact.data import prepare
 
