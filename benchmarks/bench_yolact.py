@@ -48,7 +48,7 @@ import torch
 
 from semslam_plugins.yolact import DEFAULT_WEIGHTS
 from semslam_plugins.yolact.config import resnet50
-from semslam_plugins.yolact.detect import DetectOptions, Predictor
+from semslam_plugins.yolact.detect import DetectOptions, Predictor, resolve_precision
 from semslam_plugins.yolact.model import Yolact, count_parameters
 from semslam_plugins.yolact.weights import load_weights
 
@@ -263,8 +263,12 @@ def main() -> None:
         torch.manual_seed(0)
         r50 = Yolact(resnet50()).eval()
         n_cpu = max(3, args.frames // 6)
-        report["resnet50_cpu"] = {"input": 550, "params_M": round(count_parameters(r50) / 1e6, 2), **time_predictor(Predictor(r50, opts), images, n_cpu, warmup=1)}
-        print(f"R50    @ 550  CPU : {report['resnet50_cpu']['ms_per_frame_median']:7.1f} ms/frame  {report['resnet50_cpu']['fps']:6.1f} fps")
+        report["resnet50_cpu"] = []
+        for prec in args.precision or ["auto"]:
+            arith = resolve_precision(prec, "cpu")
+            row = {"input": 550, "precision": arith, "params_M": round(count_parameters(r50) / 1e6, 2), **time_predictor(Predictor(r50, replace(opts, precision=arith)), images, n_cpu, warmup=1)}
+            report["resnet50_cpu"].append(row)
+            print(f"R50    @ 550 {arith} CPU : {row['ms_per_frame_median']:7.1f} ms/frame  {row['fps']:6.1f} fps")
         if torch.cuda.is_available():
             report["gpu"] = torch.cuda.get_device_name(0)
             for name, half in (("resnet50_cuda_fp32", False), ("resnet50_cuda_fp16", True)):
