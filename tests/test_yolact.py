@@ -764,6 +764,8 @@ def test_precision_options(monkeypatch):
         detect.resolve_precision("fp8", "cpu")
     with pytest.raises(ConfigError, match="precision"):
         YolactDetector({"precision": "fp8"})
+    with pytest.raises(PluginError, match="yolact: precision fp16 runs on CUDA only"):
+        YolactDetector({"device": "cpu", "precision": "fp16", "weights": "never-read.pt"})  # refused before the weights are looked for
     det = YolactDetector({"device": "cpu", "precision": "bf16", "worker": False})
     assert det.predictor.precision == "bf16"
     assert det.semslam_metrics(None)["yolact"]["precision"] == "bf16"

@@ -100,6 +100,10 @@ class YolactDetector:
         if threads:
             torch.set_num_threads(threads)
         self.weights = Path(self.cfg.weights) if self.cfg.weights else DEFAULT_WEIGHTS
+        try:
+            precision = "fp32" if self.cfg.precision == "auto" and not self.cfg.fast else resolve_precision(self.cfg.precision, self.device)
+        except ValueError as e:  # fp16 asked for on a CPU
+            raise PluginError(f"yolact: {e}") from None
         self.model = load_weights(self.weights, self.device, self.cfg.input_size)
         opts = DetectOptions(
             conf_threshold=min(0.05, self.cfg.score_threshold),
@@ -108,7 +112,7 @@ class YolactDetector:
             top_k=self.cfg.top_k,
             mask_threshold=model_mask_threshold(self.model, self.cfg.mask_threshold),
             fast=self.cfg.fast,
-            precision="fp32" if self.cfg.precision == "auto" and not self.cfg.fast else resolve_precision(self.cfg.precision, self.device),
+            precision=precision,
         )
         self.predictor = Predictor(self.model, opts)
         self.class_names = list(self.model.arch.class_names)
