@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     src = open_source(a.source, reg, cfg)
     frames = [src.frame(i) for i in range(min(a.frames, len(src)))]
     rows: list[list[str]] = []
-    errors: list[str] = []
+    motion_line = None  # the mask-blind motion is the same for every detector set: reported once
     for dets in [d.split("+") for d in a.detectors.split(",") if d]:
         detectors = [reg.create("detector", d, cfg.component_options(d)) for d in dets]
         sharing = ["motion" in inspect.signature(d.detect).parameters for d in detectors]  # lk_vibe_rgbd takes the motion's tracks, as in the pipeline
@@ -90,15 +90,13 @@ def main(argv: list[str] | None = None) -> int:
             row.append(f"{statistics.median(parts[k]):.1f} / {_pct(parts[k], 0.9):.1f}")
         row += [f"{statistics.mean(masked):.0f}", f"{sum(x > 0 for x in masked)} of {len(masked)}"]
         rows.append(row)
-        if step_err and not errors:
-            errors.append(
-                f"mask-blind motion against ground truth, translation error of the frame-to-frame step: median {statistics.median(step_err):.2f} mm, 90th percentile {_pct(step_err, 0.9):.2f} mm ({len(step_err)} steps)"
-            )
+        if step_err and motion_line is None:
+            motion_line = f"mask-blind motion against ground truth, translation error of the frame-to-frame step: median {statistics.median(step_err):.2f} mm, 90th percentile {_pct(step_err, 0.9):.2f} mm ({len(step_err)} steps)"
         print(f"# {'+'.join(dets)}: {len(parts['total'])} frames", file=sys.stderr, flush=True)
     print(f"## {src.description}: CPU ms per frame on one thread, median / 90th percentile\n")
     print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "total", "masked px / frame", "frames masked"]))
-    for line in errors:
-        print(f"\n{line}")
+    if motion_line:
+        print(f"\n{motion_line}")
     return 0
 
 

@@ -48,7 +48,7 @@ import torch
 
 from semslam_plugins.yolact import DEFAULT_WEIGHTS
 from semslam_plugins.yolact.config import resnet50
-from semslam_plugins.yolact.detect import DetectOptions, Predictor, resolve_precision
+from semslam_plugins.yolact.detect import PRECISIONS, DetectOptions, Predictor, resolve_precision
 from semslam_plugins.yolact.model import Yolact, count_parameters
 from semslam_plugins.yolact.weights import load_weights
 
@@ -85,8 +85,6 @@ def _models(weights: list[str], input_sizes: list[int] | None, precisions: list[
     """Each weights file loaded at each of ``input_sizes`` (default: its own input) and run in each
     of ``precisions`` (default: auto): (name for the tables, the input and the arithmetic added
     when several are asked for, model, precision resolved for its device)."""
-    from semslam_plugins.yolact.detect import resolve_precision
-
     for w in weights:
         for size in input_sizes or [None]:
             model = load_weights(w, input_size=size)
@@ -226,7 +224,7 @@ def main() -> None:
     ap.add_argument("--f1-score", type=float, default=0.4, help="with --accuracy: the score threshold of the person mask F1")
     ap.add_argument("--target", type=float, default=0.7, help="with --accuracy: the AP50 and F1 both must reach")
     ap.add_argument("--input-size", action="append", type=int, default=[], metavar="N", help="with --accuracy or --real: run each model at this square input instead of its own (repeatable)")
-    ap.add_argument("--precision", action="append", default=[], choices=["auto", "fp32", "bf16", "fp16"], help="the network's arithmetic (repeatable; default auto, as the detector)")
+    ap.add_argument("--precision", action="append", default=[], choices=["auto", *PRECISIONS], help="the network's arithmetic (repeatable; default auto, as the detector)")
     ap.add_argument("--speed", action="store_true", help="with --accuracy: time the detectors too")
     ap.add_argument("--official", action="store_true", help="time the official arithmetic (DetectOptions.fast=False) instead of the fast path")
     ap.add_argument("--real", metavar="DIR", help="a real TUM-layout sequence with ground-truth poses and no masks: person detections per frame, and how many lie on static structure")

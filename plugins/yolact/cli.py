@@ -272,10 +272,9 @@ def export(
             model.load_state_dict(obj["model"])
             meta = {"epochs": obj["state"]["epoch"], "iterations": obj["state"]["iteration"], "options": obj["options"]}
         else:
-            model = load_weights(checkpoint)
+            own = obj["arch"]["input_size"] if isinstance(obj.get("arch"), dict) else None  # the file's own architecture, not the input it records to run at
+            model = load_weights(checkpoint, input_size=own)
             meta = dict(getattr(model, "meta", {}))
-            if isinstance(obj.get("arch"), dict):  # the file's own architecture, not the input it records to run at
-                model.arch.input_size = int(obj["arch"]["input_size"])
     opts = meta.get("options")
     if isinstance(opts, dict):  # a shipped file names the files it started from, not where they lay
         meta["options"] = {k: Path(v).name if k in ("init", "resume", "backbone_weights") and isinstance(v, str) and v else v for k, v in opts.items()}
@@ -302,11 +301,11 @@ def info(weights: Path = typer.Argument(..., help="weights file")) -> None:
     a = model.arch
     console.print(f"[bold]{weights}[/] ({weights.stat().st_size / 1e6:.1f} MB)")
     console.print(f"variant {a.variant}: {a.block} blocks {a.layers}, widths {a.widths}, FPN {a.fpn_channels}, protonet {a.proto_channels} -> {a.num_prototypes} prototypes")
-    trained = dict(dict(getattr(model, "meta", {}) or {}).get("options") or {}).get("size")
+    meta = getattr(model, "meta", {}) or {}
+    trained = dict(meta.get("options") or {}).get("size")
     at = f" (trained at {trained})" if trained and int(trained) != a.input_size else ""
     console.print(f"input {a.input_size}x{a.input_size}{at}, {count_parameters(model) / 1e6:.2f} M parameters (inference)")
     console.print(f"{len(a.class_names)} classes: {', '.join(a.class_names)}")
-    meta = getattr(model, "meta", {})
     if meta:
         console.print(json.dumps(meta, indent=2, default=str))
 
