@@ -167,6 +167,7 @@ class GuardOptions(_Model):
     strong_share: float = Field(0.7, ge=0, le=1)  # ... being this share of its tracks is dynamic whole
     static_tracks: int = Field(4, ge=1)  # a segment with this many tracks ...
     static_share: float = Field(0.85, ge=0, le=1)  # ... this share on the camera motion is static: its mask is released
+    release_quiet: int = Field(10, ge=0)  # ... and none of them left the camera motion in the last this many frames (a mover that slows or stops passes for static soon after; 0: off)
     confirm_frames: int = Field(2, ge=1)  # a track counts as static evidence once on the camera motion this many frames in a row
     memory: bool = True  # carry the final mask into the next frame
     continue_fill: bool = True  # a segment dynamic in the last frame (its carried mask covers the fill share) stays dynamic whole ...

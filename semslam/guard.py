@@ -12,9 +12,11 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   depth joins to the table it stands at): the proposal's own pixels are then kept as they are;
 * **release**: the proposal's other pixels are judged per connected piece: a piece whose
   own tracks agree with the camera motion (``static_tracks`` of them, ``static_share`` on it,
-  each for ``confirm_frames`` frames in a row) is removed: the evidence there is consistent
-  with the camera, and a mask may only remove evidence that is not. A piece with no evidence
-  either way is kept as proposed;
+  each for ``confirm_frames`` frames in a row and not off it in the last ``release_quiet``
+  frames: a mover that slows or stops passes for static a few frames later, long before it
+  is known to stay) is removed: the evidence there is consistent with the camera, and a mask
+  may only remove evidence that is not. A piece with no evidence either way is kept as
+  proposed;
 * **memory**: the final mask is carried into the next frame with the estimated motion and
   each frame's depth; a carried segment that showed motion evidence in ``hold_min_frames``
   frames stays dynamic until it has shown none for ``release_frames`` frames (a mover that
@@ -361,7 +363,8 @@ class MaskGuard:
         pieces_n, pieces = cv2.connectedComponents(keep_px.astype(np.uint8), connectivity=8)
         if pieces_n > 1 and len(tl):
             pl = pieces[vi, ui]
-            p_in = np.bincount(pl[confirmed], minlength=pieces_n)
+            settled = confirmed & (motion.moved_recently >= o.release_quiet) if o.release_quiet > 0 else confirmed  # static now, and not off the camera motion lately
+            p_in = np.bincount(pl[settled], minlength=pieces_n)
             p_out = np.bincount(pl[off], minlength=pieces_n)
             p_n = p_in + p_out
             p_static = (p_n >= o.static_tracks) & (p_out <= (1.0 - o.static_share) * p_n)

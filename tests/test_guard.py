@@ -283,6 +283,24 @@ def test_the_memory_keeps_a_mover_the_detector_loses_while_it_moves_on():
         assert max(f1(lost[i].mask, frames[i].gt_dynamic) for i in later) < 0.4, off
 
 
+def test_a_piece_is_released_only_on_tracks_that_settled():
+    # the panel slides along a static ledge at its own depth (never filled whole: its proposal is
+    # judged piece by piece) for 8 frames, then stands; a detector claims it whole throughout.
+    # Its tracks pass for static a few frames after it stops, long before the panel left anyone's
+    # mind; a claim on a panel that never moved goes at once either way
+    frames = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, pause_from=8))]
+    props = [f.gt_dynamic.copy() for f in frames]
+    quick = _run_guard(frames, props, release_quiet=0)
+    settled = _run_guard(frames, props, release_quiet=10)
+    assert min(f1(settled[i].mask, frames[i].gt_dynamic) for i in range(14, 21)) > 0.9
+    assert max(f1(quick[i].mask, frames[i].gt_dynamic) for i in range(14, 21)) < 0.1
+    assert sum(d.counts["released"] for d in quick[14:21]) >= 7 and sum(d.counts["released"] for d in settled[:21]) == 0
+    assert not settled[-1].mask.any()  # ... and released once its tracks kept still for release_quiet frames
+    still = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(12, panel_step=0.0))]
+    for d in _run_guard(still, [f.gt_dynamic.copy() for f in still], release_quiet=10)[2:]:
+        assert not d.mask.any()
+
+
 PLAIN = np.full((1024, 1024, 3), 128, np.uint8)  # a plain grey panel: no corner, no LK track on it
 
 
