@@ -286,8 +286,8 @@ def test_the_memory_keeps_a_mover_the_detector_loses_while_it_moves_on():
 def test_a_piece_is_released_only_on_tracks_that_settled():
     # the panel slides along a static ledge at its own depth (never filled whole: its proposal is
     # judged piece by piece) for 8 frames, then stands; a detector claims it whole throughout.
-    # Its tracks pass for static a few frames after it stops, long before the panel left anyone's
-    # mind; a claim on a panel that never moved goes at once either way
+    # Its tracks pass for static a few frames after it stops, long before it is known to stay; a
+    # claim on a panel that never moved goes at once either way
     frames = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, pause_from=8))]
     props = [f.gt_dynamic.copy() for f in frames]
     quick = _run_guard(frames, props, release_quiet=0)
