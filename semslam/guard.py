@@ -363,7 +363,7 @@ class MaskGuard:
         pieces_n, pieces = cv2.connectedComponents(keep_px.astype(np.uint8), connectivity=8)
         if pieces_n > 1 and len(tl):
             pl = pieces[vi, ui]
-            settled = confirmed & (motion.moved_recently >= o.release_quiet) if o.release_quiet > 0 else confirmed  # static now, and not off the camera motion lately
+            settled = confirmed & (motion.moved_recently >= o.release_quiet)  # static now, and not off the camera motion lately (the count is never negative: 0 keeps every confirmed track)
             p_in = np.bincount(pl[settled], minlength=pieces_n)
             p_out = np.bincount(pl[off], minlength=pieces_n)
             p_n = p_in + p_out
