@@ -1,8 +1,9 @@
 """Per-frame cost of dynamic rejection on one core: a detector, the mask-blind motion and the mask guard.
 
 For each detector set the frames of a sequence (640 x 480 by default) are read first, then each
-frame goes through the motion estimate (``motion``, semslam.motion), the detectors (``detect``)
-and the guard's check (``guard``, semslam.guard), one thread for OpenCV and BLAS. A detector
+frame goes through the motion estimate (``motion``, semslam.motion), the detectors (``detect``),
+the guard's check (``guard``, semslam.guard) and the edge snap of its mask (``refine``,
+semslam.refine), one thread for OpenCV and BLAS. A detector
 that takes the motion (``lk_vibe_rgbd``: its tracks and rigid motion, ``shared_motion``) gets
 it, as in the pipeline. Printed: the median and 90th percentile of each part and of their sum,
 in CPU milliseconds of the thread (``time.thread_time``: what a frame costs the core, whatever
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from semslam.config import RunConfig
     from semslam.guard import MaskGuard
     from semslam.pipeline import _motion_gap, open_source
+    from semslam.refine import snap_to_depth
     from semslam.registry import Registry, get_plugin_manager
 
     cv2.setNumThreads(1)
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         detectors = [reg.create("detector", d, cfg.component_options(d)) for d in dets]
         sharing = ["motion" in inspect.signature(d.detect).parameters for d in detectors]  # lk_vibe_rgbd takes the motion's tracks, as in the pipeline
         guard = MaskGuard(cfg.guard)
-        parts: dict[str, list[float]] = {"detect": [], "motion": [], "guard": [], "total": []}
+        parts: dict[str, list[float]] = {"detect": [], "motion": [], "guard": [], "refine": [], "total": []}
         masked, step_err, last_gt = [], [], None
         for i, f in enumerate(frames):
             t0 = time.thread_time()
@@ -78,15 +80,17 @@ def main(argv: list[str] | None = None) -> int:
             t2 = time.thread_time()
             decision = guard.check(f, mask, m)
             t3 = time.thread_time()
+            snapped = snap_to_depth(decision.mask, f.depth, cfg.refine).mask if decision.checked else decision.mask
+            t4 = time.thread_time()
             if i >= a.skip:
-                for k, v in (("motion", t1 - t0), ("detect", t2 - t1), ("guard", t3 - t2), ("total", t3 - t0)):
+                for k, v in (("motion", t1 - t0), ("detect", t2 - t1), ("guard", t3 - t2), ("refine", t4 - t3), ("total", t4 - t0)):
                     parts[k].append(v * 1e3)
-                masked.append(int(decision.mask.sum()))
+                masked.append(int(snapped.sum()))
                 if m.ok and last_gt is not None and f.gt_pose is not None:
                     step_err.append(_motion_gap(last_gt, f.gt_pose, m.T_prev_cur)[0] * 1e3)  # the estimated step against the true one
             last_gt = f.gt_pose
         row = ["+".join(dets), f"{f.shape[1]}x{f.shape[0]}"]
-        for k in ("detect", "motion", "guard", "total"):
+        for k in ("detect", "motion", "guard", "refine", "total"):
             row.append(f"{statistics.median(parts[k]):.1f} / {_pct(parts[k], 0.9):.1f}")
         row += [f"{statistics.mean(masked):.0f}", f"{sum(x > 0 for x in masked)} of {len(masked)}"]
         rows.append(row)
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             motion_line = f"mask-blind motion against ground truth, translation error of the frame-to-frame step: median {statistics.median(step_err):.2f} mm, 90th percentile {_pct(step_err, 0.9):.2f} mm ({len(step_err)} steps)"
         print(f"# {'+'.join(dets)}: {len(parts['total'])} frames", file=sys.stderr, flush=True)
     print(f"## {src.description}: CPU ms per frame on one thread, median / 90th percentile\n")
-    print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "total", "masked px / frame", "frames masked"]))
+    print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "refine", "total", "masked px / frame", "frames masked"]))
     if motion_line:
         print(f"\n{motion_line}")
     return 0

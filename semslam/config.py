@@ -203,6 +203,16 @@ class GuardOptions(_Model):
     max_support_loss: float = Field(0.5, ge=0, le=1)  # the mask may take at most this share of the camera motion's tracks
 
 
+class RefineOptions(_Model):
+    """The edge snap (:mod:`semslam.refine`): the checked mask's outline moved onto the frame's
+    depth edges, within ``band_px`` of where the detectors and the guard drew it."""
+
+    band_px: int = Field(4, ge=0, le=16)  # look this far on either side of the outline (0: off)
+    window_px: int = Field(7, ge=1, le=32)  # average the interior's and the exterior's depth this far around a pixel (beyond the band)
+    min_gap_m: float = Field(0.05, ge=0)  # decide only where interior and exterior depth differ by more than this ...
+    min_gap_rel: float = Field(0.03, ge=0)  # ... and this share of the depth
+
+
 #: where ``recording.live: connect`` streams by default: a viewer (or ``rerun --serve-grpc``) on this machine
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -279,6 +289,7 @@ class RunConfig(BaseSettings):
     synthetic: SyntheticOptions = Field(default_factory=SyntheticOptions)
     fusion: FusionOptions = Field(default_factory=FusionOptions)
     guard: GuardOptions = Field(default_factory=GuardOptions)
+    refine: RefineOptions = Field(default_factory=RefineOptions)
     recording: RecordingOptions = Field(default_factory=RecordingOptions)
     components: dict[str, dict[str, Any]] = Field(default_factory=dict)  # per-component options by name
     blas_threads: int = Field(1, ge=0)  # BLAS threads (numpy's and OpenCV's OpenBLAS) during a run; 0: the libraries' own default

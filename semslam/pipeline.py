@@ -34,6 +34,7 @@ from semslam.journal import JOURNAL, Journal, JournalState, frame_record, read_j
 from semslam.logitems import FrameLog
 from semslam.motion import MotionTracker
 from semslam.outputs import claim_results_folder, disk_full_error, is_disk_full, reserve_bytes
+from semslam.refine import snap_to_depth
 from semslam.registry import Registry, get_plugin_manager
 from semslam.types import Frame, FrameResult, PoseEstimate
 from semslam.validate import Invalid, at_frame, check_mask, guard_stages, plugin_error
@@ -42,8 +43,10 @@ log = logging.getLogger(__name__)
 
 #: where the guard's per-frame masks are logged (on the camera image, beside the detectors' masks)
 GUARD_MASKS = "world/camera/image/guard"
+#: where the edge snap (:mod:`semslam.refine`) logs the pixels it added to and took out of the checked mask
+REFINE_MASKS = "world/camera/image/refine"
 
-STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "odometry", "mapping", "observers")
+STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "refine", "odometry", "mapping", "observers")
 
 
 def default_out_dir(root: Path = Path("recordings")) -> Path:
@@ -118,13 +121,17 @@ class Pipeline:
         # the mask-blind motion for an odometry backend that starts from it (``wants_motion``) in a run without the guard
         self._motion = MotionTracker(motion_options(self.config.guard)) if self.guard is None and getattr(self.odometry, "wants_motion", False) else None
         self._segmented = any(callable(getattr(d, "semslam_segment", None)) for d in self.detectors)  # a segmenter in the run (the guard's memory rules differ)
+        self._refines = config.refine.band_px > 0 and self._draws_masks()  # the edge snap (semslam.refine)
+
+    def _draws_masks(self) -> bool:
+        """Whether a detector of the run draws a mask of its own: not when every one is ``none``
+        (no mask) or declares ``exact_mask`` (ground truth, not second-guessed)."""
+        return not all(getattr(d, "exact_mask", False) or getattr(d, "name", None) == "none" for d in self.detectors)
 
     def _make_guard(self) -> MaskGuard | None:
         """The mask guard, unless it is switched off or there is nothing to check: every
         detector is ``none`` (no mask) or declares ``exact_mask`` (ground truth)."""
-        if not self.config.guard.enabled:
-            return None
-        if all(getattr(d, "exact_mask", False) or getattr(d, "name", None) == "none" for d in self.detectors):
+        if not self.config.guard.enabled or not self._draws_masks():
             return None
         opt = self.config.guard
         if opt.lookahead is None:  # the odometry backend's own choice (``guard_lookahead``; 0 when it declares none)
@@ -401,7 +408,7 @@ class Pipeline:
                     else:
                         skip(i, frame)
                     continue
-                muted = ("detectors/", GUARD_MASKS) if i % cfg.recording.intermediates_every else ()
+                muted = ("detectors/", GUARD_MASKS, REFINE_MASKS) if i % cfg.recording.intermediates_every else ()
                 ctx = FrameContext(run, frame, FrameLog(cfg.recording.enabled and i != warm, muted))
                 if i == warm:
                     # re-run the last frame of the earlier run so trackers and background models start warm
@@ -509,6 +516,10 @@ class Pipeline:
                 decision = timed("guard", lambda: guard.revise(decision, [f.decision for f in later if f.decision is not None]))
             fused = decision.mask
             _log_guard(ctx, decision)
+        if self._refines and frame.depth is not None:
+            snap = timed("refine", lambda: snap_to_depth(fused, frame.depth, cfg.refine))
+            fused = snap.mask
+            _log_refine(ctx, snap)
         static = ~dilate(fused, cfg.fusion.dilate_px)
         ctx.pose_mask = None
         if guard is not None and front.decision is not None and front.decision.checked and guard.opt.pose_check and run.trajectory and callable(getattr(self.odometry, "trial_pose", None)):
@@ -601,6 +612,9 @@ class Pipeline:
         if guard:
             guard["lookahead"] = self.guard.opt.lookahead if self.guard is not None else 0  # as run (the backend's choice when the config left it unset)
             metrics["guard"] = guard
+        refine = [m for m in run.frame_metrics if "refine/added" in m]
+        if refine:
+            metrics["refine"] = {"frames": len(refine), "added": int(sum(m["refine/added"] for m in refine)), "removed": int(sum(m["refine/removed"] for m in refine))}
         try:
             for extra in hook.semslam_metrics(run=run):
                 if extra:
@@ -768,6 +782,17 @@ def _log_guard(ctx: FrameContext, decision) -> None:
             lg.mask(f"{GUARD_MASKS}/released", decision.released, label="released", color=(40, 200, 255))
         if decision.added is not None:
             lg.mask(f"{GUARD_MASKS}/added", decision.added, label="added", color=(255, 160, 0))
+
+
+def _log_refine(ctx: FrameContext, snap) -> None:
+    """The edge snap's pixels for one frame: counted in ``ctx.metrics`` (``refine/added``,
+    ``refine/removed``) and logged as masks under :data:`REFINE_MASKS`."""
+    ctx.metrics["refine/added"] = int(snap.added.sum()) if snap.added is not None else 0
+    ctx.metrics["refine/removed"] = int(snap.removed.sum()) if snap.removed is not None else 0
+    lg = ctx.log
+    if snap.added is not None and lg.wants(REFINE_MASKS):
+        lg.mask(f"{REFINE_MASKS}/added", snap.added, label="added", color=(120, 255, 120))
+        lg.mask(f"{REFINE_MASKS}/removed", snap.removed, label="removed", color=(255, 80, 200))
 
 
 def _motion_gap(prev: np.ndarray, cur: np.ndarray, T_prev_cur: np.ndarray) -> tuple[float, float]:
