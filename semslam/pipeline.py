@@ -516,11 +516,17 @@ class Pipeline:
                 decision = timed("guard", lambda: guard.revise(decision, [f.decision for f in later if f.decision is not None]))
             fused = decision.mask
             _log_guard(ctx, decision)
+        # the odometry and the map reject the checked mask grown by fusion.dilate_px, with or
+        # without the edge snap: the snap sharpens the mask the run reports (scores, records,
+        # FrameResult.fused_mask), and only adds to what is rejected
+        rejected = dilate(fused, cfg.fusion.dilate_px)
         if self._refines and frame.depth is not None:
             snap = timed("refine", lambda: snap_to_depth(fused, frame.depth, cfg.refine))
             fused = snap.mask
+            if snap.added is not None:
+                rejected = rejected | snap.added
             _log_refine(ctx, snap)
-        static = ~dilate(fused, cfg.fusion.dilate_px)
+        static = ~rejected
         ctx.pose_mask = None
         if guard is not None and front.decision is not None and front.decision.checked and guard.opt.pose_check and run.trajectory and callable(getattr(self.odometry, "trial_pose", None)):
             ctx.pose_mask = timed("pose_check", lambda: _pose_check(self.odometry, frame, static, ctx, run.trajectory[-1].pose, guard.opt))

@@ -14,8 +14,11 @@ floor's depth: there the outline stays as it was), and only on pixels with valid
 
 The snap moves the outline by at most ``band_px``: it neither adds a mover nor takes one
 away. It runs on the checked mask (after the guard and its look-ahead), not on a detector's
-own masks and not on an exact (ground-truth) mask; the odometry and the map get the snapped
-mask grown by ``fusion.dilate_px`` as before.
+own masks and not on an exact (ground-truth) mask. The snapped mask is the one the run
+reports (``FrameResult.fused_mask``, the mask scores, the recording, ``save_masks``); the
+odometry and the map still reject the checked mask grown by ``fusion.dilate_px``, and the
+pixels the snap added: a margin around a mover costs them little, and a mask can only add to
+what they reject.
 """
 
 from __future__ import annotations

@@ -83,9 +83,9 @@ def test_the_snap_leaves_the_outline_where_depth_cannot_tell_the_sides_apart():
 
 def test_the_pipeline_snaps_the_checked_mask_and_counts_it(tmp_path):
     """On a synthetic run with ground truth the snapped mask scores higher than the unsnapped
-    one (the same detectors and guard, ``refine.band_px: 0``); the pixels are counted per frame
-    and in metrics.json, and logged under world/camera/image/refine. An exact mask (oracle) is
-    never snapped."""
+    one (the same detectors and guard, ``refine.band_px: 0``) while the odometry gets the same
+    pixels; the snap's pixels are counted per frame and in metrics.json, and logged under
+    world/camera/image/refine. An exact mask (oracle) is never snapped."""
     from semslam import runner
     from semslam.recording import read_entities
 
@@ -96,6 +96,7 @@ def test_the_pipeline_snaps_the_checked_mask_and_counts_it(tmp_path):
         source_options={"frames": 10},
         synthetic={"width": 320, "height": 240},
         recording={"intermediates_every": 1},
+        deterministic=True,
     )
     on = runner.run(RunConfig(**base, out=str(tmp_path / "on")))
     off = runner.run(RunConfig(**{**base, "recording": {"enabled": False}}, out=str(tmp_path / "off"), refine={"band_px": 0}))
@@ -104,6 +105,8 @@ def test_the_pipeline_snaps_the_checked_mask_and_counts_it(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "on" / "per_frame.jsonl").read_text().splitlines()]
     assert sum(x["metrics"]["refine/added"] for x in rows) == r["added"]
     assert on.metrics["mask_f1"] > off.metrics["mask_f1"]
+    # the odometry rejected the same pixels either way (the checked mask grown by fusion.dilate_px)
+    assert on.metrics["ate_rmse_m"] == off.metrics["ate_rmse_m"]
     assert "refine" in on.metrics["stage_ms_per_frame"]
     ents = set(read_entities(on.out_dir / "recording.rrd"))
     assert {"world/camera/image/refine/added", "world/camera/image/refine/removed"} <= ents
