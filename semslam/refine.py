@@ -62,7 +62,7 @@ def snap_to_depth(mask: np.ndarray, depth: np.ndarray | None, opt: RefineOptions
     z = np.asarray(depth[y0:y1, x0:x1], dtype=np.float32)
     valid = np.isfinite(z) & (z > 0)
     z = np.where(valid, z, 0.0).astype(np.float32)
-    k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * r + 1, 2 * r + 1))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))  # as the pipeline grows a mask: the band lies inside the mask grown by r
     mu = m.astype(np.uint8)
     inner = cv2.erode(mu, k, borderType=cv2.BORDER_REPLICATE) > 0
     outer = cv2.dilate(mu, k, borderType=cv2.BORDER_REPLICATE) == 0

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from semslam.config import RefineOptions, RunConfig
+from semslam.pipeline import dilate
 from semslam.refine import snap_to_depth
 
 
@@ -54,9 +55,11 @@ def test_the_snap_moves_a_blocky_outline_onto_the_movers_depth_edge():
     assert s.added is not None and s.added.any() and s.removed.any()
     assert np.array_equal(s.mask, (proposed | s.added) & ~s.removed)
     changed = s.added | s.removed
-    k = np.ones((2 * opt.band_px + 1,) * 2, np.uint8)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * opt.band_px + 1,) * 2)
     band = (cv2.dilate(proposed.astype(np.uint8), k) > 0) & ~(cv2.erode(proposed.astype(np.uint8), k) > 0)
     assert not (changed & ~band).any()
+    # so what it adds lies inside the mask as the pipeline grows it for the odometry (fusion.dilate_px >= band_px)
+    assert not (s.added & ~dilate(proposed, RunConfig().fusion.dilate_px)).any()
     # a mask drawn too large by more than the band keeps what lies beyond the band
     fat = cv2.dilate(true.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
     s_fat = snap_to_depth(fat, z, opt).mask
