@@ -142,9 +142,10 @@ def semslam_fuse_masks(frame: Frame, masks: list[DynamicMask], ctx: FrameContext
     """Fuse every detector's mask into one dynamic mask. Stops at the first non-None result.
 
     The built-in fuser (``trylast``) takes the union; implement this hook with
-    ``tryfirst=True`` to replace it. The pipeline then grows the result by
-    ``config.fusion.dilate_px`` pixels before odometry and mapping (metrics,
-    recording and saved masks use the mask as returned).
+    ``tryfirst=True`` to replace it. The mask guard then checks the result, and the
+    pipeline grows the checked mask by ``config.fusion.dilate_px`` pixels before odometry
+    and mapping (metrics, recording and saved masks use the checked mask after the edge
+    snap, :mod:`semslam.refine`, not grown).
 
     :return: ``H x W`` bool, ``True`` = dynamic.
     """
