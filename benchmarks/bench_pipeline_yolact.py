@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "odometry", "mapping", "observers")
+STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "refine", "odometry", "mapping", "observers")
 
 
 def child(spec: dict) -> dict:
