@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ("read", "motion", "segment", "detect", "fuse", "guard", "refine", "odometry", "mapping", "observers")
 
 
 def child(spec: dict) -> dict:
@@ -152,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
             "record": not a.no_record,
             "weights": a.weights,
         }
+        from semslam.pipeline import STAGES  # the pipeline's own stage order
+
         rows = []
         for r in range(a.repeat):
             for worker in (True, False) if r % 2 == 0 else (False, True):
