@@ -29,7 +29,15 @@ that implements ``semslam_segment``: ``yolact``, ``gt_labels``) and a motion det
   background the mover uncovers, where a motion detector fires though nothing there moves; and
   only the regions of them that touch the previous frame's (grown by ``fusion.persist_px``): a
   mover the segmenter does not know stays from frame to frame, a motion detector's speck of noise
-  blinks on and off (the first frame's pass as they are; a new mover joins one frame late).
+  blinks on and off (the first frame's pass as they are; a new mover joins one frame late);
+* and a region of that motion which touches a dynamic instance keeps its pixels farther than
+  ``fusion.clip_px`` from it only on motion evidence of its own (the frame's mask-blind tracks,
+  ``ctx.motion``): each connected piece there stays when it holds a track off the camera motion
+  and no more tracks on it than off. The segmenter draws the mover; what a motion detector grows
+  around it (the floor it stands on, the place it just left) holds no moving track, while an
+  object it carries moves with it. Without the tracks (no motion estimate) nothing is judged.
+  The pixels it takes out are counted per frame (``fusion/spill_px``) and in ``metrics.json``
+  (``fusion``).
 
 The motion masks are *trusted* — always by default (``fusion.motion_trust`` 0: the mask guard,
 :mod:`semslam.guard`, checks the fused mask against the camera motion) — or, with
@@ -133,13 +141,16 @@ def depth_gate(depth: np.ndarray | None, m: np.ndarray, abs_m: float, rel: float
     return out
 
 
-def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.ndarray | None = None, segmenters=None, state: dict | None = None) -> np.ndarray | None:
+def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.ndarray | None = None, segmenters=None, state: dict | None = None, tracks=None) -> np.ndarray | None:
     """The per-instance fusion of the module docstring, with ``opts`` a :class:`FusionOptions`.
 
     :param segmenters: the names of the run's segmenters (default: the instances' sources);
         their masks are the segmenters' verdicts, every other mask is motion evidence.
     :param state: a dict kept from frame to frame (the trust in the motion masks); None: this
         frame alone.
+    :param tracks: the frame's tracks as ``(uv, state)``: positions in the frame's pixels and each
+        one's verdict (1 on the camera motion, -1 off it; :class:`semslam.motion.CameraMotion`),
+        for ``clip_px``; None: no spill is judged.
     :return: the fused mask, or None where it does not apply (no segmenter's mask, or no motion
         mask beside it).
     """
@@ -200,6 +211,16 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
             kept[box] |= region
     still &= ~kept  # where instances overlap (a box in front of a bogus wall-sized one) the partly moving one decides
     outside = motion & ~covered & ~trail
+    if opts.clip_px > 0 and tracks is not None and outside.any() and dynamic.any():
+        # a dynamic instance's motion region beyond what the segmenter draws of it: a piece there
+        # stays only on its own evidence (a carried box's tracks move; the floor and trail a
+        # motion detector grows around a mover hold none that do)
+        spill = _touching(outside, _grow(dynamic, 1)) & ~_grow(dynamic, opts.clip_px)
+        if spill.any():
+            dropped = _unmoved(spill, *tracks)
+            outside &= ~dropped
+            if state is not None:
+                state["spill_px"] = int(dropped.sum())
     if opts.persist_px > 0 and state is not None:
         prev = state.get("outside")
         state["outside"] = outside.copy()
@@ -210,6 +231,26 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     # motion on the judged instances: kept on the dynamic ones (their depth-gated rims), dropped on the static ones
     fused |= motion & covered & ~still if opts.instance_veto else motion & covered
     return fused
+
+
+def _unmoved(m: np.ndarray, uv: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """The connected regions of ``m`` (8-neighbours) without motion evidence of their own: no
+    track off the camera motion in them, or fewer than on it (tracks at ``uv``, verdicts ``state``)."""
+    n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=8)
+    h, w = m.shape
+    if len(uv):
+        u = np.rint(uv[:, 0]).astype(int)
+        v = np.rint(uv[:, 1]).astype(int)
+        inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        lab = labels[v[inside], u[inside]]
+        st = state[inside]
+        off = np.bincount(lab[st == -1], minlength=n)
+        on = np.bincount(lab[st == 1], minlength=n)
+    else:
+        off = on = np.zeros(n, int)
+    still = (off == 0) | (off < on)
+    still[0] = False
+    return still[labels]
 
 
 def _touching(m: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -278,13 +319,33 @@ def segmenter_names(run, instances) -> set[str]:
     return names
 
 
+def _tracks(ctx) -> tuple[np.ndarray, np.ndarray] | None:
+    """The frame's mask-blind tracks (``ctx.motion``) in its own pixels, with their verdicts; None without them."""
+    motion = getattr(ctx, "motion", None)
+    if motion is None or not motion.ok:
+        return None
+    return (motion.uv + 0.5) / motion.scale - 0.5, motion.state
+
+
 @hookimpl(trylast=True)
 def semslam_fuse_masks(frame, masks, ctx):
     opts = ctx.run.config.fusion
     if opts.instances and len(masks) > 1:
         instances = list(getattr(ctx, "instances", None) or [])
         state = ctx.run.state.setdefault("fusion", {})
-        fused = fuse_instances(masks, instances, frame.shape, opts, frame.depth, segmenter_names(ctx.run, instances), state)
+        state["spill_px"] = 0
+        fused = fuse_instances(masks, instances, frame.shape, opts, frame.depth, segmenter_names(ctx.run, instances), state, _tracks(ctx))
         if fused is not None:
+            if getattr(ctx, "metrics", None) is not None:
+                ctx.metrics["fusion/spill_px"] = state["spill_px"]  # the spill check's pixels (clip_px)
             return fused
     return fuse(masks, frame.shape, opts.confirm_overlap)
+
+
+@hookimpl
+def semslam_metrics(run):
+    """``metrics.json`` ``fusion``: the pixels the spill check (``fusion.clip_px``) took out, over the frames fused per instance."""
+    frames = [m["fusion/spill_px"] for m in getattr(run, "frame_metrics", []) if "fusion/spill_px" in m]
+    if not frames:
+        return None
+    return {"fusion": {"frames": len(frames), "spill_px": int(sum(frames))}}

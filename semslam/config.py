@@ -135,6 +135,7 @@ class FusionOptions(_Model):
     depth_gate_rel: float = Field(0.2, ge=0.0)  # ... or farther than this fraction of the median depth, whichever is larger
     trail_px: int = Field(20, ge=0)  # motion this close (px) outside a dynamic instance and behind it (past its depth gate) is dropped: the background it uncovers (0: off)
     persist_px: int = Field(4, ge=0)  # motion outside every instance is kept only where a region of it touches the previous frame's, grown by this many pixels: noise blinks, a mover stays (0: off)
+    clip_px: int = Field(5, ge=0)  # motion joined to a dynamic instance keeps its pieces beyond this many px of it only on tracks of their own off the camera motion (0: off)
 
 
 class GuardOptions(_Model):

@@ -9,7 +9,7 @@ import pytest
 
 from semslam.config import FusionOptions, RunConfig
 from semslam.types import DynamicMask, Instance
-from semslam_plugins.fusion import fuse, fuse_instances, semslam_fuse_masks
+from semslam_plugins.fusion import fuse, fuse_instances, semslam_fuse_masks, semslam_metrics
 
 SHAPE = (60, 80)
 
@@ -25,7 +25,7 @@ def inst(name: str, mask: np.ndarray, score: float = 0.9, source: str = "yolact"
     return Instance(0, name, score, mask, (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)), source)
 
 
-def run(motion: np.ndarray, instances: list[Instance], verdict: np.ndarray | None = None, depth=None, state=None, **opts) -> np.ndarray:
+def run(motion: np.ndarray, instances: list[Instance], verdict: np.ndarray | None = None, depth=None, state=None, tracks=None, **opts) -> np.ndarray:
     """Fuse a motion detector's mask with a segmenter's instances and its own verdict (by
     default, as yolact makes it: its people and dogs)."""
     if verdict is None:
@@ -34,7 +34,7 @@ def run(motion: np.ndarray, instances: list[Instance], verdict: np.ndarray | Non
             if i.class_name in ("person", "dog"):
                 verdict |= i.mask
     masks = [DynamicMask("lk_vibe", motion), DynamicMask("yolact", verdict)]
-    out = fuse_instances(masks, instances, SHAPE, FusionOptions(**opts), depth, {"yolact"}, state)
+    out = fuse_instances(masks, instances, SHAPE, FusionOptions(**opts), depth, {"yolact"}, state, tracks)
     assert out is not None and out.dtype == bool and out.shape == SHAPE
     return out
 
@@ -199,6 +199,38 @@ def test_noisy_motion_is_no_evidence():
     assert np.array_equal(out, chair | box(2, 8, 2, 8))  # (the speck is new: kept only with persist_px 0)
     out = run(box(20, 38, 40, 70) | box(2, 8, 2, 8), [inst("chair", chair)], state=state, trust_min_px=100, motion_trust=0.9)  # the same, after the noise
     assert not out.any()
+
+
+def test_a_movers_spill_stays_only_on_its_own_motion_evidence():
+    # a person the segmenter outlines, and the motion detector's region around them: the floor it
+    # grew onto (no track), a box the person carries (its tracks move with them), a ghost where they
+    # stood (tracks on the camera motion), and a mover elsewhere that touches no instance (no track)
+    person = box(10, 50, 30, 40)
+    floor = box(50, 58, 32, 50)  # below the person's feet, joined to them
+    carried = box(20, 30, 40, 60)  # held out to the right
+    ghost = box(10, 50, 10, 30)  # on the left, where they were
+    other = box(2, 8, 65, 78)
+    motion = person | floor | carried | ghost | other
+    uv = np.array([[50.0, 22.0], [55.0, 27.0], [57.0, 24.0], [15.0, 20.0], [16.0, 40.0], [14.0, 30.0], [12.0, 45.0]])
+    state = np.array([-1, -1, 1, 1, 1, -1, 1], np.int8)  # the box: two off, one on; the ghost: three on, one off
+    near = lambda m, px: box(max(0, 10 - px), 50 + px, 30 - px, 40 + px) & m  # noqa: E731  (what lies within px of the person)
+    kept: dict = {}
+    out = run(motion, [inst("person", person)], tracks=(uv, state), state=kept, clip_px=5, persist_px=0)
+    assert np.array_equal(out, person | carried | other | near(floor | ghost, 5))
+    assert kept["spill_px"] == int(((floor | ghost) & ~near(floor | ghost, 5)).sum())  # counted for metrics.json
+    assert np.array_equal(run(motion, [inst("person", person)], tracks=(uv, state), clip_px=12), person | carried | other | near(floor | ghost, 12))
+    assert np.array_equal(run(motion, [inst("person", person)], tracks=(uv, state), clip_px=0), motion)  # off
+    assert np.array_equal(run(motion, [inst("person", person)], clip_px=5), motion)  # no tracks: no spill is judged
+    # the ghost's tracks turn: more of them off the camera motion than on it, and it stays
+    turned = state.copy()
+    turned[[3, 4]] = -1
+    assert np.array_equal(run(motion, [inst("person", person)], tracks=(uv, turned), clip_px=5), person | carried | ghost | other | near(floor, 5))
+
+
+def test_the_spill_pixels_are_summed_into_metrics_json():
+    run_ = SimpleNamespace(frame_metrics=[{"fusion/spill_px": 120}, {"ape_m": 0.01}, {"fusion/spill_px": 0}, {"fusion/spill_px": 30}])
+    assert semslam_metrics(run_) == {"fusion": {"frames": 3, "spill_px": 150}}
+    assert semslam_metrics(SimpleNamespace(frame_metrics=[{"ape_m": 0.0}])) is None  # no frame fused per instance
 
 
 def test_without_instances_or_motion_the_union_as_before():
