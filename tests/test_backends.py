@@ -12,6 +12,7 @@ from semslam.apps.compare import CachedSource
 from semslam.config import SyntheticOptions, build_config
 from semslam.errors import ConfigError
 from semslam.trajectory import read_trajectory
+from tests._open3d import open3d_repeats_exactly
 
 
 def _run(tmp_path, name, **kw):
@@ -203,13 +204,20 @@ def test_deterministic_runs_repeat_exactly_and_leave_open3d_as_they_found_it(tmp
     seq = SyntheticSequence(SyntheticOptions(seed=2, frames=30, width=320, height=240, people=1))
     frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
     before = o3d.utility.get_max_threads()
-    poses = []
-    for k in range(3):
-        s = _run(tmp_path, f"d{k}", source="synthetic", detectors=["lk_vibe_rgbd"], odometry="open3d", source_obj=frames, deterministic=True)
-        assert s.metrics["frames"] == 30 and s.metrics["ate_rmse_m"] < 0.05
-        poses.append(read_trajectory(s.out_dir / "trajectory.tum")[1])
-        assert o3d.utility.get_max_threads() == before  # the limit lasts for the run only
-    assert all(np.array_equal(poses[0], p) for p in poses[1:])
+    runs = {}
+    for odometry in ("kiss_icp", "open3d"):
+        for k in range(2 if odometry == "kiss_icp" else 3):
+            s = _run(tmp_path, f"{odometry}{k}", source="synthetic", detectors=["lk_vibe_rgbd"], odometry=odometry, source_obj=frames, deterministic=True)
+            assert s.metrics["frames"] == 30 and s.metrics["ate_rmse_m"] < 0.05
+            runs.setdefault(odometry, []).append((read_trajectory(s.out_dir / "trajectory.tum")[1], s.metrics["ate_rmse_m"]))
+            assert o3d.utility.get_max_threads() == before  # the limit lasts for the run only
+    same = lambda rs: all(np.array_equal(rs[0][0], p) for p, _ in rs[1:])  # noqa: E731
+    assert same(runs["kiss_icp"])  # every stage before the odometry repeats exactly, and KISS-ICP does
+    if open3d_repeats_exactly():
+        assert same(runs["open3d"])
+    else:  # where Open3D's own sums depend on its buffers' addresses, one thread repeats them only to the last bits
+        ates = [a for _, a in runs["open3d"]]
+        assert max(ates) - min(ates) < 0.002, ates
 
 
 def test_keyframe_graph_tracks_a_frame_whose_mover_is_masked(tmp_path):
