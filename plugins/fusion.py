@@ -236,32 +236,39 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
 def _unmoved(m: np.ndarray, uv: np.ndarray, state: np.ndarray) -> np.ndarray:
     """The connected regions of ``m`` (8-neighbours) without motion evidence of their own: no
     track off the camera motion in them, or fewer than on it (tracks at ``uv``, verdicts ``state``)."""
-    n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=8)
-    h, w = m.shape
+    out = np.zeros(m.shape, bool)
+    box = _bbox(m)
+    if box is None:
+        return out
+    ys, xs = box
+    n, labels = cv2.connectedComponents(m[box].view(np.uint8), connectivity=8)
+    off = on = np.zeros(n, int)
     if len(uv):
-        u = np.rint(uv[:, 0]).astype(int)
-        v = np.rint(uv[:, 1]).astype(int)
-        inside = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        u = np.rint(uv[:, 0]).astype(int) - xs.start
+        v = np.rint(uv[:, 1]).astype(int) - ys.start
+        inside = (u >= 0) & (v >= 0) & (u < labels.shape[1]) & (v < labels.shape[0])
         lab = labels[v[inside], u[inside]]
         st = state[inside]
         off = np.bincount(lab[st == -1], minlength=n)
         on = np.bincount(lab[st == 1], minlength=n)
-    else:
-        off = on = np.zeros(n, int)
     still = (off == 0) | (off < on)
     still[0] = False
-    return still[labels]
+    out[box] = np.take(still, labels)
+    return out
 
 
 def _touching(m: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """The connected regions of ``m`` (8-neighbours) that share a pixel with ``ref``."""
-    if not m.any():
-        return m
-    n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=8)
+    box = _bbox(m)
+    if box is None:
+        return m.copy()
+    n, labels = cv2.connectedComponents(m[box].view(np.uint8), connectivity=8)
     keep = np.zeros(n, bool)
-    keep[np.unique(labels[m & ref])] = True
+    keep[labels[m[box] & ref[box]]] = True
     keep[0] = False
-    return keep[labels]
+    out = np.zeros(m.shape, bool)
+    out[box] = np.take(keep, labels)
+    return out
 
 
 def _behind(trail: np.ndarray, m: np.ndarray, depth: np.ndarray | None, opts) -> None:
