@@ -96,7 +96,7 @@ def test_the_pipeline_snaps_the_checked_mask_and_counts_it(tmp_path):
     base = dict(
         source="synthetic",
         detectors=["lk_vibe_rgbd"],
-        odometry="kiss_icp",  # repeats exactly on every CPU (Open3D does not on all: tests/_open3d.py)
+        odometry="kiss_icp",  # Open3D's odometry depends on its buffers' addresses on some CPUs (tests/_open3d.py)
         writers=[],
         source_options={"frames": 10},
         synthetic={"width": 320, "height": 240},
@@ -111,7 +111,7 @@ def test_the_pipeline_snaps_the_checked_mask_and_counts_it(tmp_path):
     assert sum(x["metrics"]["refine/added"] for x in rows) == r["added"]
     assert on.metrics["mask_f1"] > off.metrics["mask_f1"]
     # the odometry rejected the same pixels either way (the checked mask grown by fusion.dilate_px)
-    assert math.isclose(on.metrics["ate_rmse_m"], off.metrics["ate_rmse_m"], rel_tol=1e-9)  # to the last bits of KISS-ICP's threaded sums
+    assert math.isclose(on.metrics["ate_rmse_m"], off.metrics["ate_rmse_m"], rel_tol=1e-9)  # the two runs' ATE differ in the 16th digit
     assert "refine" in on.metrics["stage_ms_per_frame"]
     ents = set(read_entities(on.out_dir / "recording.rrd"))
     assert {"world/camera/image/refine/added", "world/camera/image/refine/removed"} <= ents
