@@ -84,10 +84,10 @@ def test_worker_processes_give_the_same_numbers(sequential, tmp_path):
     loose = not open3d_repeats_exactly()
     for key in a:
         assert b[key]["status"] == "ok", b[key]["error"]
-        tol = 1e-4 if loose and key[1] == "open3d" else 1e-12
+        tol = 0.01 if loose and key[1] == "open3d" else 1e-12  # the pose 6 frames in: 0.1 % apart in rotation error (RPE) between two runs
         for k in NUMBERS:
             x, y = a[key][k], b[key][k]
-            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=tol, abs_tol=tol)), (key, k, x, y)
+            assert x == y or (isinstance(x, float) and math.isclose(x, y, rel_tol=tol, abs_tol=min(tol, 1e-4))), (key, k, x, y)
     assert not (tmp_path / "par" / ".frames").exists()  # the shared frame cache is removed
     assert len(par.rows) == 4
     # the workers read the frames from the disk cache: the intrinsics keep where they came from
