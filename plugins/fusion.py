@@ -147,7 +147,8 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     :param segmenters: the names of the run's segmenters (default: the instances' sources);
         their masks are the segmenters' verdicts, every other mask is motion evidence.
     :param state: a dict kept from frame to frame (the trust in the motion masks); None: this
-        frame alone.
+        frame alone. Each fused frame also leaves there the pixels its spill check took out
+        (``spill_px``).
     :param tracks: the frame's tracks as ``(uv, state)``: positions in the frame's pixels and each
         one's verdict (1 on the camera motion, -1 off it; :class:`semslam.motion.CameraMotion`),
         for ``clip_px``; None: no spill is judged.
@@ -211,6 +212,8 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
             kept[box] |= region
     still &= ~kept  # where instances overlap (a box in front of a bogus wall-sized one) the partly moving one decides
     outside = motion & ~covered & ~trail
+    if state is not None:
+        state["spill_px"] = 0
     if opts.clip_px > 0 and tracks is not None and outside.any() and dynamic.any():
         # a dynamic instance's motion region beyond what the segmenter draws of it: a piece there
         # stays only on its own evidence (a carried box's tracks move; the floor and trail a
@@ -233,42 +236,50 @@ def fuse_instances(masks, instances, shape: tuple[int, int], opts, depth: np.nda
     return fused
 
 
-def _unmoved(m: np.ndarray, uv: np.ndarray, state: np.ndarray) -> np.ndarray:
-    """The connected regions of ``m`` (8-neighbours) without motion evidence of their own: no
-    track off the camera motion in them, or fewer than on it (tracks at ``uv``, verdicts ``state``)."""
+def _regions(m: np.ndarray, pick) -> np.ndarray:
+    """The connected regions of ``m`` (8-neighbours) that ``pick(box, n, labels)`` keeps: it gets
+    the bounding box of ``m`` (the regions are labelled inside it), the number of labels and the
+    labels, and returns one bool per label (label 0, the background, is never kept)."""
     out = np.zeros(m.shape, bool)
     box = _bbox(m)
     if box is None:
         return out
-    ys, xs = box
     n, labels = cv2.connectedComponents(m[box].view(np.uint8), connectivity=8)
-    off = on = np.zeros(n, int)
-    if len(uv):
-        u = np.rint(uv[:, 0]).astype(int) - xs.start
-        v = np.rint(uv[:, 1]).astype(int) - ys.start
-        inside = (u >= 0) & (v >= 0) & (u < labels.shape[1]) & (v < labels.shape[0])
-        lab = labels[v[inside], u[inside]]
-        st = state[inside]
-        off = np.bincount(lab[st == -1], minlength=n)
-        on = np.bincount(lab[st == 1], minlength=n)
-    still = (off == 0) | (off < on)
-    still[0] = False
-    out[box] = np.take(still, labels)
+    keep = pick(box, n, labels)
+    keep[0] = False
+    out[box] = np.take(keep, labels)
     return out
+
+
+def _unmoved(m: np.ndarray, uv: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """The connected regions of ``m`` (8-neighbours) without motion evidence of their own: no
+    track off the camera motion in them, or fewer than on it (tracks at ``uv``, verdicts ``state``)."""
+
+    def still(box, n, labels):
+        off = on = np.zeros(n, int)
+        if len(uv):
+            ys, xs = box
+            u = np.rint(uv[:, 0]).astype(int) - xs.start
+            v = np.rint(uv[:, 1]).astype(int) - ys.start
+            inside = (u >= 0) & (v >= 0) & (u < labels.shape[1]) & (v < labels.shape[0])
+            lab = labels[v[inside], u[inside]]
+            st = state[inside]
+            off = np.bincount(lab[st == -1], minlength=n)
+            on = np.bincount(lab[st == 1], minlength=n)
+        return (off == 0) | (off < on)
+
+    return _regions(m, still)
 
 
 def _touching(m: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """The connected regions of ``m`` (8-neighbours) that share a pixel with ``ref``."""
-    box = _bbox(m)
-    if box is None:
-        return m.copy()
-    n, labels = cv2.connectedComponents(m[box].view(np.uint8), connectivity=8)
-    keep = np.zeros(n, bool)
-    keep[labels[m[box] & ref[box]]] = True
-    keep[0] = False
-    out = np.zeros(m.shape, bool)
-    out[box] = np.take(keep, labels)
-    return out
+
+    def touching(box, n, labels):
+        keep = np.zeros(n, bool)
+        keep[labels[m[box] & ref[box]]] = True
+        return keep
+
+    return _regions(m, touching)
 
 
 def _behind(trail: np.ndarray, m: np.ndarray, depth: np.ndarray | None, opts) -> None:
@@ -340,7 +351,6 @@ def semslam_fuse_masks(frame, masks, ctx):
     if opts.instances and len(masks) > 1:
         instances = list(getattr(ctx, "instances", None) or [])
         state = ctx.run.state.setdefault("fusion", {})
-        state["spill_px"] = 0
         fused = fuse_instances(masks, instances, frame.shape, opts, frame.depth, segmenter_names(ctx.run, instances), state, _tracks(ctx))
         if fused is not None:
             if getattr(ctx, "metrics", None) is not None:
