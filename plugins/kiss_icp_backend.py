@@ -17,6 +17,41 @@ mean ATE with ``none`` 1.61 cm, with ``lk_vibe_rgbd`` 1.49; from the tracks' mot
 0.67; ``python benchmarks/bench_rejection.py --set tuning --draw K --odometry kiss_icp``).
 The tables below were measured with the constant-velocity guess (``motion_prior: false``).
 
+Where that motion is known, the pose is not ICP's as it is: it moves ``icp_gain`` (0.2) of the
+way from the tracks' motion to ICP's pose, a complementary filter in which the tracks give each
+step and the map pulls their drift back over a few frames. In the deep synthetic rooms the
+tracks' step is about 1 mm off (photometric tracks with depth, PnP) where each of ICP's steps is
+2-45 mm off (point-to-point on depth whose noise grows to centimetres at 4-8 m). With a person
+carrying a box through one (tuning seed 21, 30 frames) ICP's pose alone has an ATE of 2.30 cm
+with the true masks, worse than 0.81 with none, since the masked movers were the nearest
+structure; with the gain 0.26 and 0.28 cm (``tests/test_backends.py``). ICP's own correction
+still sizes its correspondence threshold (kiss-icp's adaptive threshold) and is logged per frame
+(``kiss_icp_correction_m``), the pose check compares the poses this gives (``trial_pose``), and
+where the motion is unknown the pose is ICP's. ATE in cm by ``icp_gain``
+(``python benchmarks/bench_backends.py --scenes 7scenes,loop,synthetic,movers-none,movers-lk_vibe_rgbd,movers-oracle
+--backends kiss_icp --people 6 --mover-distance 0.6,1.2 --set kiss_icp.icp_gain=G``, the loop
+at 320x240 and with ``--loop-size 640x480``; the tuning draws: ``python
+benchmarks/bench_rejection.py --set tuning --draw K --frames 40 --detectors
+none,oracle,lk_vibe_rgbd --odometry kiss_icp``, the mean of 12 sequences with the default
+detector, ``lk_vibe_rgbd``):
+
+================================  ===========  ====  ===========  =============  ===========
+``icp_gain``                      1            0.5   0.3          0.2 (default)  0.1
+================================  ===========  ====  ===========  =============  ===========
+7-Scenes (``none``)               1.04         1.05  1.02         1.01           0.98
+synthetic loop 320x240            0.80         0.52  0.64         0.82           1.36
+synthetic loop 640x480            0.44         -     -            0.30           0.42
+default synthetic (``oracle``)    0.56         0.35  0.31         0.29           0.36
+close composite ``none``          5.90         3.14  2.60         2.19           1.57
+close composite ``lk_vibe_rgbd``  1.05         1.13  1.13         1.11           1.10
+close composite ``oracle``        1.20         1.17  1.20         1.14           1.15
+tuning draws 0 / 1                0.71 / 0.61  -     0.29 / 0.28  0.25 / 0.26    0.24 / 0.26
+================================  ===========  ====  ===========  =============  ===========
+
+Smaller gains trust the tracks more: best in the synthetic rooms and with close movers left in,
+worst on the small loop, whose tracks run at 160x120 (the motion works at half the input size)
+and are coarser. The gain is chosen on these scenes and the tuning draws only.
+
 The backend implements ``trial_pose`` (ICP against the local map, nothing committed), so the
 pipeline's pose check (``guard.pose_check``) can compare the checked mask's pose with the
 unmasked one; the alignment it chooses is not computed again, and the map still receives the
@@ -279,6 +314,16 @@ def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax, 
     return out[:n]
 
 
+def _scaled(T: np.ndarray, a: float) -> np.ndarray:
+    """The rigid motion ``a`` of the way from the identity to ``T`` (rotation angle and translation scaled)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(a * Rotation.from_matrix(T[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, 3] = a * T[:3, 3]
+    return out
+
+
 class KissICPOptions(ComponentOptions):
     stride: int = Field(4, ge=1)  # one point per n x n block of pixels of a 640 px wide image (4: 640x480 -> <= 19200 points); scaled with the width (320x240: 2)
     block_tol: float = Field(0.05, ge=0)  # a block's point is the centroid of its pixels within this fraction of its centre pixel's depth (depth noise averaged out); 0: the centre pixel alone
@@ -297,6 +342,7 @@ class KissICPOptions(ComponentOptions):
     motion_prior: bool = True  # start ICP from the pipeline's mask-blind camera motion (the guard's tracks, ctx.motion) when it is known, instead of the constant-velocity guess
     max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
     map_every: int = Field(2, ge=1)  # add every n-th registered frame to the local map (kiss-icp: 1); registration still runs on every frame
+    icp_gain: float = Field(0.2, gt=0, le=1)  # where the mask-blind motion is known (motion_prior), the pose moves this fraction of the way from it to ICP's (1: ICP's pose)
 
 
 class KissICPOdometry:
@@ -316,6 +362,7 @@ class KissICPOdometry:
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
         self._trials: list[tuple] = []  # this frame's trial_pose results: (frame index, static mask, points, alignment)
+        self.correction_m = 0.0  # the last registered frame's ICP correction of its initial guess (translation, metres)
 
     def kiss_config(self):
         """The :class:`kiss_icp.config.KISSConfig` these options stand for."""
@@ -388,7 +435,7 @@ class KissICPOdometry:
         aligned = tried[3] if tried is not None else None
         mapped = trials.get(id(static_mask)) if chosen is not None else None
         if aligned is not None and mapped is not None:  # that pose, and the checked mask's points for the map
-            aligned = (aligned[0], aligned[1], mapped[3][2])
+            aligned = (aligned[0], aligned[1], mapped[3][2], aligned[3])
         if self._kiss is None:
             self._kiss = KissICP(self.kiss_config())
             self._origin = frame.gt_pose.copy() if frame.gt_pose is not None else np.eye(4)
@@ -404,11 +451,15 @@ class KissICPOdometry:
             k.last_pose = k.last_pose @ k.last_delta
         pose = self._origin @ k.last_pose
         ctx.metrics["kiss_icp_points"] = float(len(pts))
+        if ok:  # how far ICP's pose lay from where it started (the tracks' motion, or constant velocity)
+            ctx.metrics["kiss_icp_correction_m"] = self.correction_m
         return PoseEstimate(frame.timestamp, pose, self.name, ok, {"points": int(len(pts))})
 
-    def _align(self, pts: np.ndarray, delta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _align(self, pts: np.ndarray, delta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """ICP of ``pts`` against the local map (kiss-icp's pose frame), nothing changed: the
-        initial guess, the registered pose and the voxelised frame the map would receive.
+        initial guess, the pose (ICP's, or with ``icp_gain`` below 1 and a known ``delta`` the
+        guess moved that fraction of the way to ICP's), the voxelised frame the map would
+        receive and ICP's own pose.
 
         :param delta: the frame-to-frame motion to start from (``T_prev_cur``; None: the last one, constant velocity)."""
         k = self._kiss
@@ -419,8 +470,11 @@ class KissICPOdometry:
         sigma = k.adaptive_threshold.get_threshold()
         guess = k.last_pose @ (k.last_delta if delta is None else delta)
         if k.local_map.empty():
-            return guess, guess, frame_down
-        return guess, k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma), frame_down
+            return guess, guess, frame_down, guess
+        icp = k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma)
+        fuse = delta is not None and self.cfg.icp_gain < 1 and np.all(np.isfinite(icp))
+        pose = guess @ _scaled(np.linalg.inv(guess) @ icp, self.cfg.icp_gain) if fuse else icp
+        return guess, pose, frame_down, icp
 
     def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, aligned: tuple | None = None) -> tuple[bool, float]:
         """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
@@ -428,12 +482,14 @@ class KissICPOdometry:
         :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity).
         :param aligned: :meth:`_align`'s result for these points, when a trial computed it."""
         k = self._kiss
-        guess, new_pose, frame_down = aligned if aligned is not None else self._align(pts, delta)
+        guess, new_pose, frame_down, icp = aligned if aligned is not None else self._align(pts, delta)
         step = np.linalg.inv(k.last_pose) @ new_pose
         jump = float(np.linalg.norm(step[:3, 3]))
         if not np.all(np.isfinite(new_pose)) or jump > self.cfg.max_step_m:
             return False, jump
-        k.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ new_pose)
+        correction = np.linalg.inv(guess) @ icp
+        k.adaptive_threshold.update_model_deviation(correction)  # ICP's own correction sizes its correspondence threshold
+        self.correction_m = float(np.linalg.norm(correction[:3, 3]))
         self._since_map += 1
         if k.local_map.empty() or self._since_map >= self.cfg.map_every:
             k.local_map.update(frame_down, new_pose)

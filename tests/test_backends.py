@@ -259,3 +259,37 @@ def test_kiss_icp_starts_from_the_mask_blind_motion(tmp_path):
     assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
     ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
     assert ate[True] < 0.02 and ate[True] < 0.5 * ate[False], ate
+
+
+def test_kiss_icp_moves_part_of_the_way_from_the_mask_blind_motion_to_icp(tmp_path):
+    # a person carrying a box through a deep synthetic room (tuning seed 21), its true masks:
+    # each of ICP's frame-to-frame steps is 2-45 mm off where the tracks' motion it starts from
+    # is about 1 mm off, and ICP's pose alone has an ATE of 2.3 cm (0.8 with no masks); moved
+    # only part of the way from the tracks' motion to ICP's pose (icp_gain), the tracks give the
+    # step and the map still pulls the drift back: 0.26 cm
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=21, frames=30, movers=["carried_box"]))
+    frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
+    runs = {
+        g: _run(tmp_path, f"g{g}", source="synthetic", detectors=["oracle"], odometry="kiss_icp", source_obj=frames, deterministic=True, components={"kiss_icp": {"icp_gain": g}} if g else {})
+        for g in (1.0, None)
+    }
+    ate = {g: s.metrics["ate_rmse_m"] for g, s in runs.items()}
+    assert ate[None] < 0.015 and ate[None] < 0.3 * ate[1.0], ate
+    rows = [json.loads(line)["metrics"] for line in (runs[None].out_dir / "per_frame.jsonl").read_text().splitlines()]
+    corrections = [r["kiss_icp_correction_m"] for r in rows[1:]]  # ICP's own correction of the tracks' motion, logged per frame
+    assert len(corrections) == 29 and 0.001 < np.median(corrections) < 0.05, corrections
+
+
+def test_a_fraction_of_a_rigid_motion():
+    from scipy.spatial.transform import Rotation
+
+    from semslam_plugins.kiss_icp_backend import _scaled
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.0, 0.3, 0.1]).as_matrix()
+    T[:3, 3] = [0.2, -0.1, 0.05]
+    assert np.allclose(_scaled(T, 1.0), T) and np.allclose(_scaled(T, 0.0), np.eye(4))
+    half = _scaled(T, 0.5)
+    assert np.allclose(Rotation.from_matrix(half[:3, :3]).as_rotvec(), [0.0, 0.15, 0.05]) and np.allclose(half[:3, 3], [0.1, -0.05, 0.025])
