@@ -39,7 +39,7 @@ detector, ``lk_vibe_rgbd``):
 ``icp_gain``                      1            0.5   0.3          0.2 (default)  0.1
 ================================  ===========  ====  ===========  =============  ===========
 7-Scenes (``none``)               1.04         1.05  1.02         1.01           0.98
-synthetic loop 320x240            0.80         0.52  0.64         0.82           1.36
+synthetic loop 320x240            0.80         0.52  0.64         0.82 (0.52 *)  1.36
 synthetic loop 640x480            0.44         -     -            0.30           0.42
 default synthetic (``oracle``)    0.56         0.35  0.31         0.29           0.36
 close composite ``none``          5.90         3.14  2.60         2.19           1.57
@@ -50,7 +50,11 @@ tuning draws 0 / 1                0.71 / 0.61  -     0.29 / 0.28  0.25 / 0.26   
 
 Smaller gains trust the tracks more: best in the synthetic rooms and with close movers left in,
 worst on the small loop, whose tracks run at 160x120 (the motion works at half the input size)
-and are coarser. The gain is chosen on these scenes and the tuning draws only.
+and are coarser. The gain is chosen on these scenes and the tuning draws only, for tracks 320
+pixels across (a 640 px frame); for coarser tracks it grows (``semslam.geometry.motion_gain``:
+a track's error is a fraction of its pixel, so the odds ``g / (1 - g)``, the tracks' variance
+over ICP's, grow with the square of the pixel's size): 0.5 at 160 px (* the small loop with
+it), 0.8 at 80.
 
 The backend implements ``trial_pose`` (ICP against the local map, nothing committed), so the
 pipeline's pose check (``guard.pose_check``) can compare the checked mask's pose with the
@@ -260,7 +264,7 @@ import numpy as np
 from numba import njit
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -314,16 +318,6 @@ def _lift_in_range(depth, mask, stride, fx, fy, cx, cy, zmin, zmax, rmin, rmax, 
     return out[:n]
 
 
-def _scaled(T: np.ndarray, a: float) -> np.ndarray:
-    """The rigid motion ``a`` of the way from the identity to ``T`` (rotation angle and translation scaled)."""
-    from scipy.spatial.transform import Rotation
-
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(a * Rotation.from_matrix(T[:3, :3]).as_rotvec()).as_matrix()
-    out[:3, 3] = a * T[:3, 3]
-    return out
-
-
 class KissICPOptions(ComponentOptions):
     stride: int = Field(4, ge=1)  # one point per n x n block of pixels of a 640 px wide image (4: 640x480 -> <= 19200 points); scaled with the width (320x240: 2)
     block_tol: float = Field(0.05, ge=0)  # a block's point is the centroid of its pixels within this fraction of its centre pixel's depth (depth noise averaged out); 0: the centre pixel alone
@@ -342,7 +336,9 @@ class KissICPOptions(ComponentOptions):
     motion_prior: bool = True  # start ICP from the pipeline's mask-blind camera motion (the guard's tracks, ctx.motion) when it is known, instead of the constant-velocity guess
     max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
     map_every: int = Field(2, ge=1)  # add every n-th registered frame to the local map (kiss-icp: 1); registration still runs on every frame
-    icp_gain: float = Field(0.2, gt=0, le=1)  # where the mask-blind motion is known (motion_prior), the pose moves this fraction of the way from it to ICP's (1: ICP's pose)
+    icp_gain: float = Field(
+        0.2, gt=0, le=1
+    )  # where the mask-blind motion is known (motion_prior), the pose moves this fraction of the way from it to ICP's (1: ICP's pose), for a 640 px wide frame; more for smaller frames, whose tracks are coarser (semslam.geometry.motion_gain)
 
 
 class KissICPOdometry:
@@ -362,6 +358,7 @@ class KissICPOdometry:
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
         self._trials: list[tuple] = []  # this frame's trial_pose results: (frame index, static mask, points, alignment)
+        self._gain = 1.0  # this frame's gain towards ICP's pose (_prior)
         self.correction_m = 0.0  # the last registered frame's ICP correction of its initial guess (translation, metres)
 
     def kiss_config(self):
@@ -401,10 +398,15 @@ class KissICPOdometry:
             float(c.block_tol),
         )
 
-    def _prior(self, ctx) -> np.ndarray | None:
-        """The frame-to-frame motion ICP starts from (``motion_prior``); None: constant velocity."""
+    def _prior(self, ctx, frame) -> np.ndarray | None:
+        """The frame-to-frame motion ICP starts from (``motion_prior``); None: constant velocity.
+        Sets the gain towards ICP's pose for it (``icp_gain`` at the tracks' resolution)."""
         prior = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
-        return prior.T_prev_cur if prior is not None and prior.ok else None
+        if prior is None or not prior.ok:
+            self._gain = 1.0
+            return None
+        self._gain = motion_gain(self.cfg.icp_gain, prior.scale * frame.depth.shape[1])
+        return prior.T_prev_cur
 
     def trial_pose(self, frame, static_mask, ctx) -> np.ndarray | None:
         """The world pose :meth:`semslam_estimate_pose` would return for ``static_mask``, the map
@@ -418,7 +420,7 @@ class KissICPOdometry:
         pts = self.points(frame, static_mask)
         if len(pts) < self.cfg.min_points:
             return None
-        aligned = self._align(pts, self._prior(ctx))
+        aligned = self._align(pts, self._prior(ctx, frame))
         self._trials.append((frame.index, static_mask, pts, aligned))
         return self._origin @ aligned[1]
 
@@ -442,7 +444,7 @@ class KissICPOdometry:
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            ok, step = self._register(pts, self._prior(ctx), aligned)
+            ok, step = self._register(pts, self._prior(ctx, frame), aligned)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
@@ -472,8 +474,8 @@ class KissICPOdometry:
         if k.local_map.empty():
             return guess, guess, frame_down, guess
         icp = k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma)
-        fuse = delta is not None and self.cfg.icp_gain < 1 and np.all(np.isfinite(icp))
-        pose = guess @ _scaled(np.linalg.inv(guess) @ icp, self.cfg.icp_gain) if fuse else icp
+        fuse = delta is not None and self._gain < 1 and np.all(np.isfinite(icp))
+        pose = guess @ partial_motion(np.linalg.inv(guess) @ icp, self._gain) if fuse else icp
         return guess, pose, frame_down, icp
 
     def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, aligned: tuple | None = None) -> tuple[bool, float]:

@@ -77,3 +77,27 @@ def assign(cost: np.ndarray) -> list[tuple[int, int]]:
 
     rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, 1e6))
     return [(int(r), int(c)) for r, c in zip(rows, cols) if np.isfinite(cost[r, c])]
+
+
+def partial_motion(T: np.ndarray, a: float) -> np.ndarray:
+    """The rigid motion ``a`` of the way from the identity to ``T`` (4x4): its rotation angle
+    about the same axis and its translation, each scaled by ``a``. The odometry backends move
+    their pose this part of the way from the mask-blind motion to their own result."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(a * Rotation.from_matrix(T[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, 3] = a * T[:3, 3]
+    return out
+
+
+def motion_gain(gain: float, tracked_width: float, reference_width: float = 320.0) -> float:
+    """A backend's gain towards its own pose (``gain`` as chosen where the mask-blind motion
+    tracks ``reference_width`` pixels across, i.e. a 640 px frame at the motion's half scale)
+    for tracks ``tracked_width`` pixels across. A track's error is a fraction of a pixel, so the
+    motion's error grows as its pixels do: the odds ``gain / (1 - gain)``, the motion's variance
+    over the backend's, scale with ``(reference_width / tracked_width) ** 2``. 1 stays 1."""
+    if gain >= 1.0 or tracked_width <= 0:
+        return 1.0
+    odds = gain / (1.0 - gain) * (reference_width / tracked_width) ** 2
+    return odds / (1.0 + odds)
