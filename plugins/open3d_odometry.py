@@ -3,6 +3,39 @@
 Dynamic pixels are removed from the source frame (and from the target, with
 the mask it had when it was tracked) by zeroing their depth: Open3D's RGB-D
 odometry only uses pixels with valid depth, so movers take no part.
+
+The odometry starts from the pipeline's mask-blind camera motion (``motion_prior``: the
+frame's LK tracks with depth, :mod:`semslam.motion`; the backend declares ``wants_motion``,
+so the pipeline tracks it in runs without the guard too) instead of a constant-velocity
+guess, and the pose moves ``track_gain`` (0.5) of the way from that motion to the
+odometry's result, as ``kiss_icp``'s ``icp_gain`` does: the tracks and the keyframe
+alignment each carry half of every step. Where the motion is unknown both fall back to the
+constant-velocity guess and the odometry's pose. ATE in cm (``python
+benchmarks/bench_backends.py --scenes 7scenes,loop,synthetic,movers-none,movers-lk_vibe_rgbd,movers-oracle
+--backends open3d --people 6 --mover-distance 0.6,1.2 --set open3d.motion_prior=P --set
+open3d.track_gain=G``; the tuning draws: ``python benchmarks/bench_rejection.py --set tuning
+--draw K --frames 40 --detectors none,oracle,lk_vibe_rgbd --odometry open3d``, the mean of 12
+sequences with ``lk_vibe_rgbd``; Open3D's sums depend on its buffers' addresses on some CPUs,
+so single figures move by up to a few tenths of a millimetre from run to run):
+
+================================  ================  ===========  =============  ===========
+``motion_prior``, ``track_gain``  off (before)      on, 1        on, 0.5        on, 0.2
+================================  ================  ===========  =============  ===========
+7-Scenes (``none``)               0.70              0.71         0.70           0.73
+synthetic loop 320x240            0.64              0.67         0.43 (0.51 *)  1.05
+default synthetic (``oracle``)    0.20              0.20         0.16           0.26
+close composite ``none``          0.98              0.85         0.78           0.70
+close composite ``lk_vibe_rgbd``  1.46              0.86         0.80           0.79
+close composite ``oracle``        0.79              0.75         0.70           0.77
+tuning draws 0 / 1                0.34 / 0.38       0.34 / 0.33  0.28 / 0.28    0.27 / 0.26
+================================  ================  ===========  =============  ===========
+
+0.2, best on the tuning draws, loses on the small loop, whose tracks run at 160x120; 0.5 is
+level with the odometry alone on 7-Scenes and better on every other row. The gain is for
+tracks 320 pixels across (a 640 px frame) and grows for coarser ones as ``kiss_icp``'s does
+(``semslam.geometry.motion_gain``): 0.8 at 160 px (* the small loop with it), 0.94 at 80. A person crossing a synthetic room (tuning seed
+23, 30 frames): 1.78 cm with ``none`` from the constant-velocity guess, 0.27 from the tracks'
+motion, 0.16 with the gain (``tests/test_backends.py``).
 """
 
 from __future__ import annotations
@@ -14,7 +47,7 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, start_pose, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, start_pose, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +63,10 @@ class Open3DOdometryConfig(ComponentOptions):
     keyframe_rotation_deg: float = Field(8.0, gt=0)  # ... or this much rotation
     min_static_fraction: float = Field(0.05, ge=0, le=1)  # below this share of static valid pixels, coast on the motion model
     min_fitness: float = Field(0.05, ge=0, le=1)  # a result with fewer inlier correspondences counts as a tracking failure
+    motion_prior: bool = True  # start from the pipeline's mask-blind camera motion (ctx.motion) when it is known, instead of constant velocity
+    track_gain: float = Field(
+        0.5, gt=0, le=1
+    )  # with that motion known: the pose moves this fraction of the way from it to the odometry's (1: the odometry's), for a 640 px wide frame; more for smaller frames (semslam.geometry.motion_gain)
 
 
 class Open3DOdometry:
@@ -41,6 +78,7 @@ class Open3DOdometry:
 
     def __init__(self, options: dict) -> None:
         self.cfg = validate_options(Open3DOdometryConfig, options, self.name)
+        self.wants_motion = self.cfg.motion_prior
         self._ref = None  # (rgbd, pose) of the tracking reference
         self._last_pose = None
         self._velocity = np.eye(4)
@@ -76,7 +114,10 @@ class Open3DOdometry:
             self._last_pose = pose
             return PoseEstimate(frame.timestamp, pose, self.name, True, {"keyframe": True, "valid_fraction": valid})
         ref_rgbd, ref_pose = self._ref
-        guess = np.linalg.inv(ref_pose) @ self._last_pose @ self._velocity  # T_ref_cur predicted by constant velocity
+        motion = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
+        prior = motion.T_prev_cur if motion is not None and motion.ok else None
+        gain = motion_gain(self.cfg.track_gain, motion.scale * frame.depth.shape[1]) if prior is not None else 1.0  # more for coarser tracks
+        guess = np.linalg.inv(ref_pose) @ self._last_pose @ (self._velocity if prior is None else prior)  # T_ref_cur predicted
         ok, T_ref_cur, fitness = False, guess, 0.0
         if valid >= self.cfg.min_static_fraction:
             try:
@@ -85,7 +126,7 @@ class Open3DOdometry:
                 T = res.transformation.numpy()
                 ok = bool(np.all(np.isfinite(T)) and fitness >= self.cfg.min_fitness)
                 if ok:
-                    T_ref_cur = T
+                    T_ref_cur = T if gain >= 1 else guess @ partial_motion(np.linalg.inv(guess) @ T, gain)
             except RuntimeError as e:  # open3d raises when too few correspondences remain
                 log.debug("open3d odometry failed at %s: %s", frame.stamp_name, e)
         if not ok:

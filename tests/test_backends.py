@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -285,11 +286,29 @@ def test_kiss_icp_moves_part_of_the_way_from_the_mask_blind_motion_to_icp(tmp_pa
 def test_a_fraction_of_a_rigid_motion():
     from scipy.spatial.transform import Rotation
 
-    from semslam_plugins.kiss_icp_backend import _scaled
+    from semslam import motion_gain, partial_motion
 
     T = np.eye(4)
     T[:3, :3] = Rotation.from_rotvec([0.0, 0.3, 0.1]).as_matrix()
     T[:3, 3] = [0.2, -0.1, 0.05]
-    assert np.allclose(_scaled(T, 1.0), T) and np.allclose(_scaled(T, 0.0), np.eye(4))
-    half = _scaled(T, 0.5)
+    assert np.allclose(partial_motion(T, 1.0), T) and np.allclose(partial_motion(T, 0.0), np.eye(4))
+    # the gain is chosen for tracks 320 px across; for coarser ones the tracks' share of the variance grows
+    assert math.isclose(motion_gain(0.2, 320), 0.2) and math.isclose(motion_gain(0.2, 160), 0.5) and math.isclose(motion_gain(0.5, 160), 0.8) and motion_gain(1.0, 80) == 1.0
+    half = partial_motion(T, 0.5)
     assert np.allclose(Rotation.from_matrix(half[:3, :3]).as_rotvec(), [0.0, 0.15, 0.05]) and np.allclose(half[:3, 3], [0.1, -0.05, 0.025])
+
+
+def test_open3d_starts_from_the_mask_blind_motion_and_moves_part_of_the_way_to_its_own(tmp_path):
+    # a person crossing a synthetic room (tuning seed 23), nothing masked: from the
+    # constant-velocity guess Open3D's odometry ends 1.8 cm off; from the tracks' motion, and
+    # half-way from it to the odometry's pose (track_gain), 0.2 cm
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=23, frames=30, movers=["person_across"]))
+    frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
+    runs = {
+        p: _run(tmp_path, f"o{p}", source="synthetic", odometry="open3d", source_obj=frames, deterministic=True, components={} if p else {"open3d": {"motion_prior": False}}) for p in (False, True)
+    }
+    assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
+    ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
+    assert ate[True] < 0.005 and ate[True] < 0.3 * ate[False], ate

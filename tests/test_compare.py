@@ -19,8 +19,11 @@ NUMBERS = ("frames", "ate_rmse_m", "ate_mean_m", "ate_max_m", "rpe_trans_m", "rp
 
 
 def _run(out, jobs=1):
-    # deterministic: Open3D on one thread, so that runs in this process and in workers can be compared exactly
-    return compare(["plane"], "none,oracle", "open3d,ground_truth", out, frames=6, jobs=jobs, plugins=[PROBE], writers=[], deterministic=True)
+    # deterministic: Open3D on one thread, so that runs in this process and in workers can be compared exactly;
+    # from the constant-velocity guess: started from the tracks' motion, Open3D's odometry on this
+    # fronto-parallel plane at 80 x 60 pixels turns the last-bit differences of its sums (on CPUs
+    # where they depend on its buffers' addresses) into ATEs 25 % apart (0.94-1.18 cm, `oracle`)
+    return compare(["plane"], "none,oracle", "open3d,ground_truth", out, frames=6, jobs=jobs, plugins=[PROBE], writers=[], deterministic=True, components={"open3d": {"motion_prior": False}})
 
 
 @pytest.fixture(scope="module")
