@@ -6,7 +6,19 @@ in a ROS stack), on static pixels only:
 1. **Tracking.** Every frame is registered to the current keyframe with
    Open3D's tensor RGB-D odometry (multi-scale hybrid photometric/geometric,
    as in :mod:`semslam_plugins.open3d_odometry`), the dynamic pixels' depth
-   zeroed so movers take no part.
+   zeroed so movers take no part. As there, it starts from the mask-blind
+   motion of the frame's tracks (``motion_prior``) and the pose moves
+   ``track_gain`` (0.5, for a 640 px frame) of the way from that motion to the
+   odometry's; the odometry edges take the poses this gives. ATE in cm without /
+   with (``python benchmarks/bench_backends.py --backends keyframe_graph --scenes
+   7scenes,loop,synthetic,movers-none,movers-lk_vibe_rgbd,movers-oracle --people 6
+   --mover-distance 0.6,1.2 --set keyframe_graph.motion_prior=P``, the loop also
+   with ``--loop-size 640x480``): 7-Scenes 0.71 / 0.70, the synthetic loop 0.57 /
+   0.46 (closed either way) and at 640x480 0.32 / 0.18, the default synthetic
+   sequence 0.17 / 0.14, the close composite with ``none`` 2.59 / 1.28,
+   ``lk_vibe_rgbd`` 0.88 / 0.76, ``oracle`` 0.79 / 0.70; tuning draws 0 / 1 with
+   ``lk_vibe_rgbd`` (``benchmarks/bench_rejection.py --set tuning --draw K
+   --odometry keyframe_graph``) 0.34 / 0.38 against 0.28 / 0.28.
 2. **Keyframes.** A frame becomes a keyframe when it moved more than
    ``keyframe_translation`` / ``keyframe_rotation_deg`` from the keyframe, or
    its overlap with it (the share of the frame's usable pixels, static and in
@@ -41,7 +53,7 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +71,8 @@ class KeyframeGraphConfig(ComponentOptions):
     min_fitness: float = Field(0.3, ge=0, le=1)  # a tracking result matching a lower share of the frame's usable pixels (static, depth in range) is a failure
     # keyframes
     keyframe_translation: float = Field(0.10, gt=0)  # new keyframe after this much motion from the keyframe (m)
+    motion_prior: bool = True  # track from the pipeline's mask-blind camera motion (ctx.motion) when it is known, instead of constant velocity (as open3d)
+    track_gain: float = Field(0.5, gt=0, le=1)  # with that motion known: the pose moves this fraction of the way from it to the odometry's, for a 640 px wide frame (as open3d)
     keyframe_rotation_deg: float = Field(8.0, gt=0)  # ... or this much rotation
     keyframe_min_overlap: float = Field(0.4, ge=0, le=1)  # ... or when its overlap with it (the share of usable pixels matched) drops below this
     local_edges: int = Field(2, ge=0)  # also link a new keyframe to this many keyframes before the previous one
@@ -104,6 +118,7 @@ class KeyframeGraph:
 
     def __init__(self, options: dict) -> None:
         self.cfg = validate_options(KeyframeGraphConfig, options, self.name)
+        self.wants_motion = self.cfg.motion_prior
         od = o3d.t.pipelines.odometry
         self._method = {"hybrid": od.Method.Hybrid, "point_to_plane": od.Method.PointToPlane, "intensity": od.Method.Intensity}[self.cfg.method]
         self._criteria = [od.OdometryConvergenceCriteria(int(n)) for n in self.cfg.iterations]
@@ -308,10 +323,15 @@ class KeyframeGraph:
             self._last_pose = pose
             return PoseEstimate(frame.timestamp, pose, self.name, True, {"keyframe": True, "keyframe_id": kf.id})
         ref = self.keyframes[-1]
-        guess = np.linalg.inv(ref.pose) @ self._last_pose @ self._velocity
+        motion = getattr(ctx, "motion", None) if c.motion_prior else None
+        prior = motion.T_prev_cur if motion is not None and motion.ok else None
+        guess = np.linalg.inv(ref.pose) @ self._last_pose @ (self._velocity if prior is None else prior)
         ok, T_ref_cur, fitness = False, guess, 0.0
         if valid >= c.min_static_fraction:
             ok, T_ref_cur, fitness = self._odometry(rgbd, ref.rgbd, guess, valid)
+            gain = motion_gain(c.track_gain, motion.scale * frame.depth.shape[1]) if prior is not None else 1.0
+            if ok and gain < 1:  # part of the way from the tracks' motion to the odometry's (open3d's track_gain)
+                T_ref_cur = guess @ partial_motion(np.linalg.inv(guess) @ T_ref_cur, gain)
         if not ok:
             log.warning("keyframe_graph: tracking failed at frame %s (static valid %.1f%%, fitness %.2f); using the motion model", frame.stamp_name, 100 * valid, fitness)
         pose = ref.pose @ T_ref_cur

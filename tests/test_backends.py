@@ -312,3 +312,18 @@ def test_open3d_starts_from_the_mask_blind_motion_and_moves_part_of_the_way_to_i
     assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
     ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
     assert ate[True] < 0.005 and ate[True] < 0.3 * ate[False], ate
+
+
+def test_keyframe_graph_starts_from_the_mask_blind_motion_as_open3d_does(tmp_path):
+    # the same crossing (tuning seed 23, nothing masked): 1.8 cm from the constant-velocity guess, 0.16 from the tracks' motion
+    from semslam.sim import SyntheticSequence
+
+    seq = SyntheticSequence(SyntheticOptions(seed=23, frames=30, movers=["person_across"]))
+    frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
+    runs = {
+        p: _run(tmp_path, f"k{p}", source="synthetic", odometry="keyframe_graph", source_obj=frames, deterministic=True, components={} if p else {"keyframe_graph": {"motion_prior": False}})
+        for p in (False, True)
+    }
+    assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
+    ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
+    assert ate[True] < 0.005 and ate[True] < 0.3 * ate[False], ate
