@@ -298,31 +298,17 @@ def test_a_fraction_of_a_rigid_motion():
     assert np.allclose(Rotation.from_matrix(half[:3, :3]).as_rotvec(), [0.0, 0.15, 0.05]) and np.allclose(half[:3, 3], [0.1, -0.05, 0.025])
 
 
-def test_open3d_starts_from_the_mask_blind_motion_and_moves_part_of_the_way_to_its_own(tmp_path):
+@pytest.mark.parametrize("odometry", ["open3d", "keyframe_graph"])
+def test_open3d_tracking_starts_from_the_mask_blind_motion_and_moves_part_of_the_way_to_its_own(tmp_path, odometry):
     # a person crossing a synthetic room (tuning seed 23), nothing masked: from the
-    # constant-velocity guess Open3D's odometry ends 1.8 cm off; from the tracks' motion, and
-    # half-way from it to the odometry's pose (track_gain), 0.2 cm
+    # constant-velocity guess Open3D's odometry ends 1.8 cm off (with and without the keyframe
+    # graph); from the tracks' motion, and half-way from it to the odometry's pose (track_gain), 0.16
     from semslam.sim import SyntheticSequence
 
     seq = SyntheticSequence(SyntheticOptions(seed=23, frames=30, movers=["person_across"]))
     frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
     runs = {
-        p: _run(tmp_path, f"o{p}", source="synthetic", odometry="open3d", source_obj=frames, deterministic=True, components={} if p else {"open3d": {"motion_prior": False}}) for p in (False, True)
-    }
-    assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
-    ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
-    assert ate[True] < 0.005 and ate[True] < 0.3 * ate[False], ate
-
-
-def test_keyframe_graph_starts_from_the_mask_blind_motion_as_open3d_does(tmp_path):
-    # the same crossing (tuning seed 23, nothing masked): 1.8 cm from the constant-velocity guess, 0.16 from the tracks' motion
-    from semslam.sim import SyntheticSequence
-
-    seq = SyntheticSequence(SyntheticOptions(seed=23, frames=30, movers=["person_across"]))
-    frames = CachedSource([seq.frame(i) for i in range(30)], seq.intrinsics, seq.description)
-    runs = {
-        p: _run(tmp_path, f"k{p}", source="synthetic", odometry="keyframe_graph", source_obj=frames, deterministic=True, components={} if p else {"keyframe_graph": {"motion_prior": False}})
-        for p in (False, True)
+        p: _run(tmp_path, f"o{p}", source="synthetic", odometry=odometry, source_obj=frames, deterministic=True, components={} if p else {odometry: {"motion_prior": False}}) for p in (False, True)
     }
     assert runs[True].metrics["stage_ms_per_frame"]["motion"] > 0 and runs[False].metrics["stage_ms_per_frame"]["motion"] == 0
     ate = {p: s.metrics["ate_rmse_m"] for p, s in runs.items()}
