@@ -70,9 +70,9 @@ class KeyframeGraphConfig(ComponentOptions):
     min_static_fraction: float = Field(0.05, ge=0, le=1)  # below this share of static valid pixels, coast on the motion model
     min_fitness: float = Field(0.3, ge=0, le=1)  # a tracking result matching a lower share of the frame's usable pixels (static, depth in range) is a failure
     # keyframes
-    keyframe_translation: float = Field(0.10, gt=0)  # new keyframe after this much motion from the keyframe (m)
     motion_prior: bool = True  # track from the pipeline's mask-blind camera motion (ctx.motion) when it is known, instead of constant velocity (as open3d)
-    track_gain: float = Field(0.5, gt=0, le=1)  # with that motion known: the pose moves this fraction of the way from it to the odometry's, for a 640 px wide frame (as open3d)
+    track_gain: float = Field(0.5, gt=0, le=1)  # with that motion known, the pose moves this part of the way from it to the odometry's (640 px frames; motion_gain)
+    keyframe_translation: float = Field(0.10, gt=0)  # new keyframe after this much motion from the keyframe (m)
     keyframe_rotation_deg: float = Field(8.0, gt=0)  # ... or this much rotation
     keyframe_min_overlap: float = Field(0.4, ge=0, le=1)  # ... or when its overlap with it (the share of usable pixels matched) drops below this
     local_edges: int = Field(2, ge=0)  # also link a new keyframe to this many keyframes before the previous one

@@ -336,9 +336,7 @@ class KissICPOptions(ComponentOptions):
     motion_prior: bool = True  # start ICP from the pipeline's mask-blind camera motion (the guard's tracks, ctx.motion) when it is known, instead of the constant-velocity guess
     max_source_points: int = Field(1500, ge=0)  # register at most this many of the frame's voxelised points (an even subset; 0: all)
     map_every: int = Field(2, ge=1)  # add every n-th registered frame to the local map (kiss-icp: 1); registration still runs on every frame
-    icp_gain: float = Field(
-        0.2, gt=0, le=1
-    )  # where the mask-blind motion is known (motion_prior), the pose moves this fraction of the way from it to ICP's (1: ICP's pose), for a 640 px wide frame; more for smaller frames, whose tracks are coarser (semslam.geometry.motion_gain)
+    icp_gain: float = Field(0.2, gt=0, le=1)  # with the mask-blind motion known, the pose moves this part of the way from it to ICP's (1: ICP's; 640 px frames, more for smaller: motion_gain)
 
 
 class KissICPOdometry:

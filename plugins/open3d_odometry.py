@@ -64,9 +64,7 @@ class Open3DOdometryConfig(ComponentOptions):
     min_static_fraction: float = Field(0.05, ge=0, le=1)  # below this share of static valid pixels, coast on the motion model
     min_fitness: float = Field(0.05, ge=0, le=1)  # a result with fewer inlier correspondences counts as a tracking failure
     motion_prior: bool = True  # start from the pipeline's mask-blind camera motion (ctx.motion) when it is known, instead of constant velocity
-    track_gain: float = Field(
-        0.5, gt=0, le=1
-    )  # with that motion known: the pose moves this fraction of the way from it to the odometry's (1: the odometry's), for a 640 px wide frame; more for smaller frames (semslam.geometry.motion_gain)
+    track_gain: float = Field(0.5, gt=0, le=1)  # with that motion known, the pose moves this part of the way from it to the odometry's (1: its own; 640 px frames, more for smaller: motion_gain)
 
 
 class Open3DOdometry:
