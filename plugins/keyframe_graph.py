@@ -53,7 +53,7 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, pose_toward, tracked_prior, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -323,15 +323,13 @@ class KeyframeGraph:
             self._last_pose = pose
             return PoseEstimate(frame.timestamp, pose, self.name, True, {"keyframe": True, "keyframe_id": kf.id})
         ref = self.keyframes[-1]
-        motion = getattr(ctx, "motion", None) if c.motion_prior else None
-        prior = motion.T_prev_cur if motion is not None and motion.ok else None
+        prior, gain = tracked_prior(ctx, frame, c.track_gain, c.motion_prior)
         guess = np.linalg.inv(ref.pose) @ self._last_pose @ (self._velocity if prior is None else prior)
         ok, T_ref_cur, fitness = False, guess, 0.0
         if valid >= c.min_static_fraction:
             ok, T_ref_cur, fitness = self._odometry(rgbd, ref.rgbd, guess, valid)
-            gain = motion_gain(c.track_gain, motion.scale * frame.depth.shape[1]) if prior is not None else 1.0
-            if ok and gain < 1:  # part of the way from the tracks' motion to the odometry's (open3d's track_gain)
-                T_ref_cur = guess @ partial_motion(np.linalg.inv(guess) @ T_ref_cur, gain)
+            if ok:  # part of the way from the tracks' motion to the odometry's (open3d's track_gain)
+                T_ref_cur = pose_toward(guess, T_ref_cur, gain)
         if not ok:
             log.warning("keyframe_graph: tracking failed at frame %s (static valid %.1f%%, fitness %.2f); using the motion model", frame.stamp_name, 100 * valid, fitness)
         pose = ref.pose @ T_ref_cur

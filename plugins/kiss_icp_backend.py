@@ -264,7 +264,7 @@ import numpy as np
 from numba import njit
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, pose_toward, tracked_prior, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -356,7 +356,6 @@ class KissICPOdometry:
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
         self._trials: list[tuple] = []  # this frame's trial_pose results: (frame index, static mask, points, alignment)
-        self._gain = 1.0  # this frame's gain towards ICP's pose (_prior)
         self.correction_m = 0.0  # the last registered frame's ICP correction of its initial guess (translation, metres)
 
     def kiss_config(self):
@@ -396,15 +395,10 @@ class KissICPOdometry:
             float(c.block_tol),
         )
 
-    def _prior(self, ctx, frame) -> np.ndarray | None:
-        """The frame-to-frame motion ICP starts from (``motion_prior``); None: constant velocity.
-        Sets the gain towards ICP's pose for it (``icp_gain`` at the tracks' resolution)."""
-        prior = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
-        if prior is None or not prior.ok:
-            self._gain = 1.0
-            return None
-        self._gain = motion_gain(self.cfg.icp_gain, prior.scale * frame.depth.shape[1])
-        return prior.T_prev_cur
+    def _prior(self, ctx, frame) -> tuple[np.ndarray | None, float]:
+        """The frame-to-frame motion ICP starts from (``motion_prior``; None: constant velocity)
+        and the gain towards ICP's pose for it (``icp_gain`` at the tracks' resolution)."""
+        return tracked_prior(ctx, frame, self.cfg.icp_gain, self.cfg.motion_prior)
 
     def trial_pose(self, frame, static_mask, ctx) -> np.ndarray | None:
         """The world pose :meth:`semslam_estimate_pose` would return for ``static_mask``, the map
@@ -418,7 +412,7 @@ class KissICPOdometry:
         pts = self.points(frame, static_mask)
         if len(pts) < self.cfg.min_points:
             return None
-        aligned = self._align(pts, self._prior(ctx, frame))
+        aligned = self._align(pts, *self._prior(ctx, frame))
         self._trials.append((frame.index, static_mask, pts, aligned))
         return self._origin @ aligned[1]
 
@@ -442,7 +436,7 @@ class KissICPOdometry:
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            ok, step = self._register(pts, self._prior(ctx, frame), aligned)
+            ok, step = self._register(pts, *self._prior(ctx, frame), aligned)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
@@ -455,13 +449,13 @@ class KissICPOdometry:
             ctx.metrics["kiss_icp_correction_m"] = self.correction_m
         return PoseEstimate(frame.timestamp, pose, self.name, ok, {"points": int(len(pts))})
 
-    def _align(self, pts: np.ndarray, delta: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _align(self, pts: np.ndarray, delta: np.ndarray | None, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """ICP of ``pts`` against the local map (kiss-icp's pose frame), nothing changed: the
-        initial guess, the pose (ICP's, or with ``icp_gain`` below 1 and a known ``delta`` the
-        guess moved that fraction of the way to ICP's), the voxelised frame the map would
-        receive and ICP's own pose.
+        initial guess, the pose (the guess moved ``gain`` of the way to ICP's: ICP's for 1), the
+        voxelised frame the map would receive and ICP's own pose.
 
-        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; None: the last one, constant velocity)."""
+        :param delta: the frame-to-frame motion to start from (``T_prev_cur``; None: the last one, constant velocity).
+        :param gain: from :meth:`_prior`, below 1 only with a known ``delta``."""
         k = self._kiss
         source, frame_down = k.voxelize(pts)  # pts are kiss-icp's preprocessed frame already (points())
         cap = self.cfg.max_source_points
@@ -472,17 +466,17 @@ class KissICPOdometry:
         if k.local_map.empty():
             return guess, guess, frame_down, guess
         icp = k.registration.align_points_to_map(points=source, voxel_map=k.local_map, initial_guess=guess, max_correspondance_distance=3 * sigma, kernel=sigma)
-        fuse = delta is not None and self._gain < 1 and np.all(np.isfinite(icp))
-        pose = guess @ partial_motion(np.linalg.inv(guess) @ icp, self._gain) if fuse else icp
+        pose = pose_toward(guess, icp, gain) if np.all(np.isfinite(icp)) else icp
         return guess, pose, frame_down, icp
 
-    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, aligned: tuple | None = None) -> tuple[bool, float]:
+    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, gain: float = 1.0, aligned: tuple | None = None) -> tuple[bool, float]:
         """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
 
         :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity).
+        :param gain: the part of the way from the guess to ICP's pose (:meth:`_align`).
         :param aligned: :meth:`_align`'s result for these points, when a trial computed it."""
         k = self._kiss
-        guess, new_pose, frame_down, icp = aligned if aligned is not None else self._align(pts, delta)
+        guess, new_pose, frame_down, icp = aligned if aligned is not None else self._align(pts, delta, gain)
         step = np.linalg.inv(k.last_pose) @ new_pose
         jump = float(np.linalg.norm(step[:3, 3]))
         if not np.all(np.isfinite(new_pose)) or jump > self.cfg.max_step_m:

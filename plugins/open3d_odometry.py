@@ -47,7 +47,7 @@ import numpy as np
 import open3d as o3d
 from pydantic import Field
 
-from semslam import ComponentOptions, PoseEstimate, hookimpl, motion_gain, partial_motion, start_pose, validate_options
+from semslam import ComponentOptions, PoseEstimate, hookimpl, pose_toward, start_pose, tracked_prior, validate_options
 
 log = logging.getLogger(__name__)
 
@@ -112,9 +112,7 @@ class Open3DOdometry:
             self._last_pose = pose
             return PoseEstimate(frame.timestamp, pose, self.name, True, {"keyframe": True, "valid_fraction": valid})
         ref_rgbd, ref_pose = self._ref
-        motion = getattr(ctx, "motion", None) if self.cfg.motion_prior else None
-        prior = motion.T_prev_cur if motion is not None and motion.ok else None
-        gain = motion_gain(self.cfg.track_gain, motion.scale * frame.depth.shape[1]) if prior is not None else 1.0  # more for coarser tracks
+        prior, gain = tracked_prior(ctx, frame, self.cfg.track_gain, self.cfg.motion_prior)
         guess = np.linalg.inv(ref_pose) @ self._last_pose @ (self._velocity if prior is None else prior)  # T_ref_cur predicted
         ok, T_ref_cur, fitness = False, guess, 0.0
         if valid >= self.cfg.min_static_fraction:
@@ -124,7 +122,7 @@ class Open3DOdometry:
                 T = res.transformation.numpy()
                 ok = bool(np.all(np.isfinite(T)) and fitness >= self.cfg.min_fitness)
                 if ok:
-                    T_ref_cur = T if gain >= 1 else guess @ partial_motion(np.linalg.inv(guess) @ T, gain)
+                    T_ref_cur = pose_toward(guess, T, gain)
             except RuntimeError as e:  # open3d raises when too few correspondences remain
                 log.debug("open3d odometry failed at %s: %s", frame.stamp_name, e)
         if not ok:

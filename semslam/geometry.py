@@ -101,3 +101,20 @@ def motion_gain(gain: float, tracked_width: float, reference_width: float = 320.
         return 1.0
     odds = gain / (1.0 - gain) * (reference_width / tracked_width) ** 2
     return odds / (1.0 + odds)
+
+
+def pose_toward(start: np.ndarray, end: np.ndarray, a: float) -> np.ndarray:
+    """The pose ``a`` of the way from ``start`` to ``end`` (4x4): ``start`` moved by
+    :func:`partial_motion` of the motion between them; ``end`` itself for ``a >= 1``."""
+    return end if a >= 1.0 else start @ partial_motion(np.linalg.inv(start) @ end, a)
+
+
+def tracked_prior(ctx, frame, gain: float, enabled: bool = True) -> tuple[np.ndarray | None, float]:
+    """Where an odometry backend starts from the frame's mask-blind motion (``ctx.motion``, its
+    ``motion_prior`` option ``enabled``): that step ``T_prev_cur`` and the backend's gain towards
+    its own pose for these tracks (:func:`motion_gain` of ``gain`` at the tracks' width);
+    ``(None, 1.0)`` where it is off or the motion is unknown."""
+    motion = getattr(ctx, "motion", None) if enabled else None
+    if motion is None or not motion.ok:
+        return None, 1.0
+    return motion.T_prev_cur, motion_gain(gain, motion.scale * frame.depth.shape[1])
