@@ -24,20 +24,27 @@ def open3d_repeats_exactly() -> bool:
     K = o3d.core.Tensor(seq.intrinsics.K)
     crit = [od.OdometryConvergenceCriteria(n) for n in (10, 5, 3)]
 
-    def rgbd(f):
-        return o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(f.rgb, np.float32) / 255.0)), o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(f.depth, np.float32)))
-        )
+    def image(a, offset):  # the pixels ``offset`` floats into a buffer of their own, so that they start at 16 alignments
+        a = np.ascontiguousarray(a, np.float32)
+        flat = o3d.core.Tensor(np.zeros(a.size + 16, np.float32))
+        view = flat[offset : offset + a.size]
+        view[:] = o3d.core.Tensor(a.ravel())
+        return o3d.t.geometry.Image(view.reshape(a.shape))
+
+    def rgbd(f, offset):
+        return o3d.t.geometry.RGBDImage(image(f.rgb / 255.0, offset), image(f.depth, offset))
 
     before = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)
     try:
         poses, keep, pair = [], [], None
-        for i in range(8):
+        for i in range(32):
             keep.append(o3d.core.Tensor(np.zeros(1 + 7 * i, np.float32)))  # each pair of frames lands elsewhere in Open3D's heap ...
-            pair = rgbd(f1), rgbd(f0)  # ... beside the last one, still held
+            pair = rgbd(f1, i % 16), rgbd(f0, i % 16)  # ... beside the last one, still held
             res = od.rgbd_odometry_multi_scale(*pair, K, o3d.core.Tensor(np.eye(4)), 1.0, 6.0, crit, od.Method.Hybrid)
             poses.append(res.transformation.numpy())
+            if not np.array_equal(poses[0], poses[-1]):
+                break
     finally:
         o3d.utility.set_max_threads(before)
-    return all(np.array_equal(poses[0], p) for p in poses[1:])
+    return np.array_equal(poses[0], poses[-1])
