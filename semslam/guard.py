@@ -144,14 +144,14 @@ def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) ->
     """``mask`` at ``size``: a pixel is set where enough of its area is (``any_px``: any of it)."""
     if (mask.shape[1], mask.shape[0]) == size:
         return mask.copy()
-    return cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
+    return cv2.resize(mask.view(np.uint8) * np.uint8(255), size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
 
 
 def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     h, w = shape
     if mask.shape == (h, w):
         return mask
-    return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+    return cv2.resize(np.ascontiguousarray(mask).view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)  # nearest: every value a copy of a 0 or a 1
 
 
 def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
@@ -253,7 +253,7 @@ class MaskGuard:
         size = (max(8, int(round(tsize[0] * f))), max(8, int(round(tsize[1] * f))))
         f = size[0] / tsize[0]  # guard pixels per motion pixel
         K = self.tracker.K.scaled(*size)
-        depth = cv2.resize(frame.depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+        depth = cv2.resize(np.asarray(frame.depth, np.float32), size, interpolation=cv2.INTER_NEAREST)
         valid = np.isfinite(depth) & (depth > self.tracker.opt.depth_min) & (depth < self.tracker.opt.depth_max)
         P = _down_mask(proposal, size)
         labels, areas = depth_segments(depth, valid, o.step_abs_m, o.step_rel)
@@ -453,13 +453,14 @@ class MaskGuard:
         # the full-size mask: the proposal where it is kept, whole dynamic segments added
         final_small = dyn_px | keep_px
         full = proposal.shape
-        kept_region = _up_mask(cv2.dilate((keep_px | dyn_px).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0, full)
-        mask = (proposal & kept_region) | _up_mask(dyn_px, full)
+        kept_region = _up_mask(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full)
+        added = dyn_px  # what is masked at full size beyond the proposal: whole dynamic segments ...
         if o.memory_out and not segmented:
-            shown = remembered & keep_px & ~P  # the memory's pixels beside the proposal, still there
+            shown = remembered & keep_px & ~P  # ... and the memory's pixels beside the proposal, still there
             if left is not None:
                 shown &= ~left
-            mask |= _up_mask(shown, full)
+            added = dyn_px | shown
+        mask = (proposal & kept_region) | _up_mask(added, full)  # one upsampling: nearest-neighbour upsampling commutes with the union
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only
         # extended the claim

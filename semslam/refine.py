@@ -67,14 +67,16 @@ def snap_to_depth(mask: np.ndarray, depth: np.ndarray | None, opt: RefineOptions
     inner = cv2.erode(mu, k, borderType=cv2.BORDER_REPLICATE) > 0
     outer = cv2.dilate(mu, k, borderType=cv2.BORDER_REPLICATE) == 0
     band = ~inner & ~outer & valid
-    by, bx = np.nonzero(band)
-    if by.size == 0:
+    yx = cv2.findNonZero(band.view(np.uint8))  # (x, y) in row-major order, as np.nonzero gives them, in a fraction of its time
+    if yx is None:
         return Snap(mask, None, None)
+    yx = yx.reshape(-1, 2)
+    by, bx = yx[:, 1], yx[:, 0]
     # the window's sums at half size (the window spans 2 (band_px + window_px) + 1 pixels),
     # read back at the band's pixels only
     vin = (inner & valid).astype(np.float32)
     vout = (outer & valid).astype(np.float32)
-    planes = np.dstack([vin, z * vin, vout, z * vout])
+    planes = cv2.merge([vin, z * vin, vout, z * vout])  # H x W x 4, as np.dstack stacks them
     hh, hw = (planes.shape[0] + 1) // 2, (planes.shape[1] + 1) // 2
     half = cv2.resize(planes, (hw, hh), interpolation=cv2.INTER_AREA)
     sums = _box_sum(half, r + w + 1)[by // 2, bx // 2]
