@@ -96,6 +96,8 @@ class LKViBeDetector:
         self._A = np.eye(3)  # model grid -> current frame
         self._history: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []  # (past image, past depth, past -> current camera)
         self._prev_depth_small: np.ndarray | None = None  # the previous depth at the processing resolution
+        self._uncut: tuple[np.ndarray, np.ndarray, int, np.ndarray] | None = None  # the latest uncut depth labelling (z, m, n, labels), see _labelled
+        self._zmins: list[tuple[np.ndarray, np.ndarray]] = []  # the latest depths' window minima (z, zmin), see _window_min
         self._size: tuple[int, int] | None = None
         self._vibe_live = True  # the ViBe+ model followed the frames up to the previous one
         self.frames = 0
@@ -326,9 +328,15 @@ class LKViBeDetector:
 
     def _depth_small(self, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Depth at the processing resolution (nearest), 0 where invalid."""
-        d = depth if (depth.shape[1], depth.shape[0]) == size else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+        w, h = size
+        if depth.shape == (2 * h, 2 * w):
+            d = depth[::2, ::2]  # the pixels INTER_NEAREST picks at an exact halving (floor(2 x)), without the copy
+        else:
+            d = depth if (depth.shape[1], depth.shape[0]) == size else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
         d = np.asarray(d, np.float32)
-        return np.where(np.isfinite(d), d, np.float32(0))
+        out = np.empty(d.shape, np.float32)
+        kernels.finite_or_zero(d, out)
+        return out
 
     def _grow_in_depth(self, z: np.ndarray, seeds: np.ndarray, f: float = 1.0, support: np.ndarray | None = None, cut: np.ndarray | None = None) -> np.ndarray:
         """The depth-connected regions (no depth step above ``grow_abs_m + grow_rel * z``
@@ -343,30 +351,53 @@ class LKViBeDetector:
         cfg = self.cfg
         if cut is None or not cut.any():
             return self._regions(z, seeds, f, support)
-        out = self._regions(np.where(cut, np.float32(0), z), seeds, f, support)
+        out = self._regions(z, seeds, f, support, cut)
         if cfg.grow_restore_px > 0 and out.any():
             r = cfg.grow_restore_px
             near = cv2.dilate(out.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).view(bool)
             out |= near & self._regions(z, seeds, f, support)
         return out
 
-    def _regions(self, z: np.ndarray, seeds: np.ndarray, f: float, support: np.ndarray | None) -> np.ndarray:
-        """The seeded depth-connected regions of ``z`` (0 = no depth), see :meth:`_grow_in_depth`."""
+    def _labelled(self, z: np.ndarray, cut: np.ndarray | None) -> tuple[np.ndarray, int, np.ndarray]:
+        """The continuity mask of ``z`` with the ``cut`` pixels' depth set to 0 (see
+        :func:`.kernels.continuity`) and its 4-connected components ``(m, n, labels)``. The
+        uncut labelling of a frame's depth serves every growing of the frame (the seeds' and
+        the left trail's restore), so the latest one is kept (by identity: the frame's depth
+        array is this detector's own and never changed in place)."""
+        cached = self._uncut
+        if cut is None and cached is not None and cached[0] is z:  # the same array: the same labelling
+            return cached[1:]
         cfg = self.cfg
+        zc = np.ascontiguousarray(z, np.float32)
         m = np.empty(z.shape, bool)
-        kernels.continuity(np.ascontiguousarray(z, np.float32), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
-        n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)  # the areas by bincount: half the cost of ...WithStats
-        count = np.bincount(labels[seeds & m], minlength=n)
-        count[0] = 0
-        area = np.bincount(labels.ravel(), minlength=n)
-        keep = (count >= max(2.0, cfg.grow_min_seeds * z.size)) & (area <= cfg.grow_max_frac * z.size)
-        if support is not None and cfg.grow_support > 0:  # ViBe+ must see change on part of the region
-            keep &= np.bincount(labels[support & m], minlength=n) >= cfg.grow_support * area
-        keep[0] = False
-        out = keep[labels]
-        if cfg.grow_radius_m > 0 and out.any():
+        kernels.continuity_cut(zc, np.ascontiguousarray(cut) if cut is not None else np.zeros((0, 0), bool), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
+        n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
+        if cut is None:
+            self._uncut = (z, m, n, labels)  # z is held: no other array can take its id
+        return m, n, labels
+
+    def _regions(self, z: np.ndarray, seeds: np.ndarray, f: float, support: np.ndarray | None, cut: np.ndarray | None = None) -> np.ndarray:
+        """The seeded depth-connected regions of ``z`` (0 = no depth) with the ``cut`` pixels
+        taken out, see :meth:`_grow_in_depth`."""
+        cfg = self.cfg
+        m, n, labels = self._labelled(z, cut)
+        out = np.empty(z.shape, bool)
+        supported = support is not None and cfg.grow_support > 0  # ViBe+ must see change on part of the region
+        kept = kernels.seeded_regions(
+            labels,
+            n,
+            np.ascontiguousarray(seeds),
+            np.ascontiguousarray(support) if supported else np.zeros((0, 0), bool),
+            max(2.0, cfg.grow_min_seeds * z.size),
+            cfg.grow_max_frac * z.size,
+            float(cfg.grow_support),
+            out,
+        )
+        if cfg.grow_radius_m > 0 and kept:
             # no farther than grow_radius_m (3D, roughly) from the nearest seed: a region that
             # touches a table or the floor stops near the contact instead of taking all of it
+            if cut is not None:
+                z = np.where(cut, np.float32(0), z)
             dist, lab = cv2.distanceTransformWithLabels((~(seeds & m)).view(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
             sy, sx = np.nonzero(seeds & m)  # label i (1-based) is the i-th zero pixel in row-major order
             zs = np.concatenate([[0.0], z[sy, sx]]).astype(np.float32)[lab]
@@ -389,11 +420,11 @@ class LKViBeDetector:
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         cur = np.ascontiguousarray(z, np.float32)
-        gone, _, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T))  # the past frame's points "moved in" against this frame: left
+        gone, _, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T), confirm=False)  # the past frame's points "moved in" against this frame: left
         seeds = np.zeros(z.shape, bool)
         if not gone.any():
             return seeds
-        v, u = np.nonzero(gone)
+        v, u = np.divmod(np.flatnonzero(gone), z.shape[1])  # np.nonzero's pixels, in its order, at a tenth of its cost
         d = past_z[v, u].astype(np.float64)
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         X = np.stack([(u - cx) * d / fx, (v - cy) * d / fy, d], 1) @ R.T + t
@@ -403,16 +434,24 @@ class LKViBeDetector:
         vv = np.rint(fy * X[ok, 1] / X[ok, 2] + cy).astype(int)
         zz = X[ok, 2].astype(np.float32)
         inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+        if not inside.any():
+            return seeds
+        uu, vv, zz = uu[inside], vv[inside], zz[inside]
         trail = np.zeros(z.shape, np.float32)
-        trail[vv[inside], uu[inside]] = zz[inside]
+        trail[vv, uu] = zz
+        # the seeds lie within left_px of the trail: the work is done on its bounding box grown by
+        # left_px (the trail depths are positive and 0 around them, so the box's dilation is the
+        # image's there, whatever the border; outside it nothing is near)
         r = cfg.left_px
+        box = np.s_[max(int(vv.min()) - r, 0) : int(vv.max()) + r + 1, max(int(uu.min()) - r, 0) : int(uu.max()) + r + 1]
+        trail, cur = trail[box], cur[box]
         near = cv2.dilate(trail, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))  # the depth that left, beside its trail
-        seeds = (near > 0) & (trail == 0) & (cur > 0) & (np.abs(cur - near) <= cfg.grow_abs_m + cfg.grow_rel * near)
+        seeds[box] = (near > 0) & (trail == 0) & (cur > 0) & (np.abs(cur - near) <= cfg.grow_abs_m + cfg.grow_rel * near)
         return seeds
 
     def _depth_change(
-        self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray, img: np.ndarray | None = None, past_img: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray, img: np.ndarray | None = None, past_img: np.ndarray | None = None, confirm: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Per pixel, compare the current depth with a past frame through the rigid camera motion.
 
         Each pixel is moved with its depth into the past camera (``T``: past -> current) and
@@ -429,16 +468,18 @@ class LKViBeDetector:
         * *same colour* (with ``img`` and ``past_img``): the past frame shows the pixel's colour
           where it sees the point (L1 over RGB below ``veto_diff``), in the same pass.
 
+        :param confirm: compute ``confirmed`` (else it is None).
         :return: the bool masks ``(moved_in, confirmed, same)``; ``same`` is None without images.
         """
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
-        k = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.change_window, cfg.change_window))
         past = np.ascontiguousarray(past_z, np.float32)
-        zmin = cv2.erode(np.where(past > 0, past, np.float32(1e4)).astype(np.float32), k)
-        moved_in, confirmed, same = np.empty(z.shape, bool), np.empty(z.shape, bool), np.empty(z.shape, bool)
+        zmin = self._window_min(past)
         colour = img is not None and past_img is not None
-        none = np.zeros((0, 0, 3), np.uint8)
+        unwanted, none = np.zeros((0, 0), bool), np.zeros((0, 0, 3), np.uint8)  # (0, 0): an output not computed; no colour test
+        moved_in = np.empty(z.shape, bool)
+        confirmed = np.empty(z.shape, bool) if confirm else unwanted
+        same = np.empty(z.shape, bool) if colour else unwanted
         kernels.depth_change(
             np.ascontiguousarray(z, np.float32),
             past,
@@ -457,7 +498,22 @@ class LKViBeDetector:
             confirmed,
             same,
         )
-        return moved_in, confirmed, (same if colour else None)
+        return moved_in, (confirmed if confirm else None), (same if colour else None)
+
+    def _window_min(self, z: np.ndarray) -> np.ndarray:
+        """The minimum of the depth ``z`` over the ``change_window``, 1e4 where no depth is
+        known (see :meth:`_depth_change`). A frame's is computed for the left test
+        (:meth:`_left_edges`, the frame as the current one) and used again ``veto_gap`` frames
+        later (the frame as the past one), so those of the latest frames' depths are kept."""
+        for zj, mj in self._zmins:
+            if zj is z:  # the same array (held here: no other can take its id)
+                return mj
+        far = np.empty(z.shape, np.float32)
+        kernels.unknown_far(z, 1e4, far)  # no past depth: no minimum
+        zmin = cv2.erode(far, cv2.getStructuringElement(cv2.MORPH_RECT, (self.cfg.change_window, self.cfg.change_window)), dst=far)  # in place: no fresh pages
+        self._zmins.append((z, zmin))
+        del self._zmins[: max(0, len(self._zmins) - self.cfg.veto_gap - 1)]
+        return zmin
 
     def _shared(self, motion: Any, sx: float) -> GlobalMotion | None:
         """The global motion from the pipeline's mask-blind motion (``shared_motion``): its
