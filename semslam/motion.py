@@ -104,29 +104,40 @@ def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> np.ndar
 
 
 def _kabsch_batch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Kabsch for a batch of minimal samples: P, Q (B, 3, 3) -> (B, 4, 4), P ~ T Q."""
-    cp, cq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
-    H = np.einsum("bni,bnj->bij", Q - cq, P - cp)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
-    Vt = Vt.copy()
-    Vt[:, 2, :] *= d[:, None]
-    R = np.einsum("bji,bkj->bik", Vt, U)
+    """Kabsch for a batch of minimal samples: P, Q (B, 3, 3) -> (B, 4, 4), P ~ T Q.
+
+    Worked on with the batch as the last axis (``[point, coordinate, sample]``, ``[row, column, sample]``): numpy's
+    operations on (B, 3, 3) arrays would run their inner loops 3 values at a time. Every sum is formed as
+    ``mean`` and ``einsum`` form it on the (B, 3, 3) arrays (the means as ``(a + b + c) / 3``, the 3x3 products
+    term by term, added left to right), so every value is the same to the bit; SVD and determinant are LAPACK's as before."""
+    Ps, Qs = P.transpose(1, 2, 0), Q.transpose(1, 2, 0)  # [n, i]: coordinate i of sample point n
+    cp, cq = (Ps[0] + Ps[1] + Ps[2]) / 3, (Qs[0] + Qs[1] + Qs[2]) / 3
+    Pc, Qc = Ps - cp, Qs - cq
+    H = Qc[0, :, None] * Pc[0, None] + Qc[1, :, None] * Pc[1, None] + Qc[2, :, None] * Pc[2, None]  # [i, j]: sum_n Qc[n, i] Pc[n, j]
+    U, _, Vt = np.linalg.svd(H.transpose(2, 0, 1))
+    Vs, Us = Vt.transpose(1, 2, 0), U.transpose(2, 1, 0)  # Vs[j, i] = Vt[:, j, i], Us[j, k] = U[:, k, j]
+    head = Vs[0, :, None] * Us[0, None] + Vs[1, :, None] * Us[1, None]  # the first two terms of V U^T
+    d = np.sign(np.linalg.det((head + Vs[2, :, None] * Us[2, None]).transpose(2, 0, 1)))
+    R = head + (Vs[2] * d)[:, None] * Us[2, None]  # [i, k]: V diag(1, 1, d) U^T
     T = np.tile(np.eye(4), (len(P), 1, 1))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = cp[:, 0] - np.einsum("bij,bj->bi", R, cq[:, 0])
+    T[:, :3, :3] = R.transpose(2, 0, 1)
+    T[:, :3, 3] = (cp - (R[:, 0] * cq[0] + R[:, 1] * cq[1] + R[:, 2] * cq[2])).T
     return T
 
 
 def lift(uv: np.ndarray, depth: np.ndarray, K: Intrinsics, dmin: float, dmax: float) -> tuple[np.ndarray, np.ndarray]:
     """3D points (N, 3) of pixel positions ``uv`` on ``depth`` (nearest pixel) and whether each is valid."""
     h, w = depth.shape
-    ui = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
-    vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    # np.minimum/np.maximum clip the integer indices exactly as np.clip does, without its Python-level overhead (lift runs on every frame's tracks)
+    ui = np.minimum(np.maximum(np.rint(uv[:, 0]).astype(int), 0), w - 1)
+    vi = np.minimum(np.maximum(np.rint(uv[:, 1]).astype(int), 0), h - 1)
     z = depth[vi, ui].astype(np.float64)
     ok = np.isfinite(z) & (z > dmin) & (z < dmax)
     z = np.where(ok, z, 1.0)
-    X = np.stack([(uv[:, 0] - K.cx) * z / K.fx, (uv[:, 1] - K.cy) * z / K.fy, z], axis=1)
+    X = np.empty((len(z), 3))
+    X[:, 0] = (uv[:, 0] - K.cx) * z / K.fx
+    X[:, 1] = (uv[:, 1] - K.cy) * z / K.fy
+    X[:, 2] = z
     return X, ok
 
 
@@ -167,9 +178,34 @@ def seen_through(depth: np.ndarray, K: Intrinsics, T_old_cur: np.ndarray, old_de
 
 
 def _small_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``depth`` at ``size`` (nearest pixel, float32)."""
     if (depth.shape[1], depth.shape[0]) == size:
         return depth
-    return cv2.resize(depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+    if depth.shape == (2 * size[1], 2 * size[0]):
+        # exactly half the size: INTER_NEAREST picks source pixel floor(2 x) = 2 x, i.e. every other row and column (a fresh contiguous copy, as the resize gives)
+        return np.ascontiguousarray(depth[::2, ::2], dtype=np.float32)
+    return cv2.resize(depth.astype(np.float32, copy=False), size, interpolation=cv2.INTER_NEAREST)
+
+
+def _lk_status(st: np.ndarray, pts: np.ndarray, win: int, size: tuple[int, int]) -> np.ndarray:
+    """Which tracks ``calcOpticalFlowPyrLK`` with its default flags reports found, from a call with
+    ``OPTFLOW_LK_GET_MIN_EIGENVALS`` (status ``st``, final positions ``pts`` (N, 2), window ``win``, image
+    ``size``). The flag changes only the error output: the tracks are the same, but the default error (the
+    window's mean difference at the final position, costly) also drops each track whose window's top-left
+    corner, ``floor(pts - (win - 1) / 2)`` in float32, lies left of / above ``-win`` or at / past the image's
+    width / height there. The same test drops them here."""
+    c = np.floor(pts - np.float32((win - 1) * 0.5))
+    return (st.ravel() == 1) & (c[:, 0] >= -win) & (c[:, 0] < size[0]) & (c[:, 1] >= -win) & (c[:, 1] < size[1])
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a non-empty 1-D float array, bit for bit, without its generic machinery: the middle
+    element of the sorted values or the mean (sum, then halved) of the middle two; nan where any value is nan."""
+    s = np.sort(a)  # nans sort last
+    n = len(s)
+    if np.isnan(s[-1]):
+        return np.nan
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2
 
 
 class MotionTracker:
@@ -219,11 +255,14 @@ class MotionTracker:
         ok = False
         state = np.zeros(0, np.int8)
         if self._grey is not None and n0:
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._grey, grey, uv_prev.reshape(-1, 1, 2), None, winSize=(o.win_size, o.win_size), maxLevel=o.max_level)
-            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._grey, p1, None, winSize=(o.win_size, o.win_size), maxLevel=o.max_level)
-            p1 = p1.reshape(-1, 2)
-            fb = np.linalg.norm(p0r.reshape(-1, 2) - uv_prev, axis=1)
-            keep = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < o.fb_max_px) & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= size[0] - 1) & (p1[:, 1] <= size[1] - 1)
+            # the error output is the cheap minimum eigenvalue (unused): the tracks are the same, and _lk_status gives the status the default error would
+            lk = {"winSize": (o.win_size, o.win_size), "maxLevel": o.max_level, "flags": cv2.OPTFLOW_LK_GET_MIN_EIGENVALS}
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._grey, grey, uv_prev.reshape(-1, 1, 2), None, **lk)
+            p0r, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._grey, p1, None, **lk)
+            p1, p0r = p1.reshape(-1, 2), p0r.reshape(-1, 2)
+            fb = np.linalg.norm(p0r - uv_prev, axis=1)
+            keep = _lk_status(st, p1, o.win_size, size) & _lk_status(st2, p0r, o.win_size, size) & (fb < o.fb_max_px)
+            keep &= (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= size[0] - 1) & (p1[:, 1] <= size[1] - 1)
             uv_prev, uv, age, moved, hist, ids = uv_prev[keep], p1[keep], self._age[keep], self._moved[keep], self._hist[keep], self._ids[keep]
             state = np.zeros(len(uv), np.int8)
             if dsmall is not None and self._depth is not None and len(uv) >= o.min_inliers:
@@ -302,7 +341,7 @@ class MotionTracker:
             T1 = self._refine_pnp(T, X0[m], uv1[m])
             # once more on the tracks this fit explains best (the residuals of a slow mover's tracks stand out now)
             e = self._reprojection_error(T1, X0, uv1)
-            tight = m & (e < np.median(e[m]) * 2.0 + 0.05)
+            tight = m & (e < _median(e[m]) * 2.0 + 0.05)
             if tight.sum() >= 6:
                 T1 = self._refine_pnp(T1, X0[tight], uv1[tight])
             T = T1
@@ -345,17 +384,22 @@ class MotionTracker:
         tolerance grows by the shift that this error of the motion's translation gives a point
         at its depth)."""
         o, K = self.opt, self.K
-        R, t = Ts[:, :3, :3], Ts[:, :3, 3]
-        # previous points in the current camera: R^T (X0 - t), as one batched product
-        Xp = np.matmul((X0[None, :, :] - t[:, None, :]).astype(np.float32), R.astype(np.float32))
+        # previous points in the current camera: R^T (X0 - t), as one batched product. X0 - t (float64, rounded to float32) is written
+        # coordinate-major, from coordinate-major copies, through a transposed view: broadcasting over a trailing axis of 3 would run
+        # numpy's inner loops 3 values at a time (the same values either way)
+        D = np.empty((len(Ts), len(X0), 3), np.float32)
+        np.subtract(np.ascontiguousarray(X0.T)[:, None, :], np.ascontiguousarray(Ts[:, :3, 3].T)[:, :, None], out=D.transpose(2, 0, 1))
+        Xp = np.matmul(D, Ts[:, :3, :3].astype(np.float32))
         u, v, front = project(Xp, K)
-        e2 = (u - uv1[None, :, 0]) ** 2 + (v - uv1[None, :, 1]) ** 2
+        e2 = (u - uv1[:, 0]) ** 2 + (v - uv1[:, 1]) ** 2
         tol_px = _depth_tolerance(o.inlier_px, K, drift, Xp[..., 2])
-        good = (e2 < tol_px**2) & front & ok0[None]
-        diff = Xp - X1[None].astype(np.float32)
-        d3 = (diff * diff).sum(2)
-        tol = o.inlier_abs_m + o.inlier_rel * X1[None, :, 2]
-        good &= ~ok1[None] | (d3 < tol * tol)
+        good = (e2 < tol_px**2) & front & ok0
+        # the squared 3D distance, summed x + y + z in this order (as numpy's sum over the trailing axis of 3 adds them)
+        X1f = X1.astype(np.float32)
+        dx, dy, dz = Xp[..., 0] - X1f[:, 0], Xp[..., 1] - X1f[:, 1], Xp[..., 2] - X1f[:, 2]
+        d3 = dx * dx + dy * dy + dz * dz
+        tol = o.inlier_abs_m + o.inlier_rel * X1[:, 2]
+        good &= ~ok1 | (d3 < tol * tol)
         return good
 
     def _top_up(self, grey, uv, age, moved, hist, ids):
@@ -393,13 +437,16 @@ class MotionTracker:
         have = np.isfinite(hist[:, :, 0])
         have[:, len(self._past) :] = False
         oldest = np.where(have.any(1), have.shape[1] - 1 - np.argmax(have[:, ::-1], axis=1), -1)
+        pose_inv = None  # the current camera <- world, computed once (on first use)
         for k in range(1, len(self._past)):  # k = 0 is the previous frame: the frame-to-frame test covers it
             sel = np.flatnonzero(oldest == k)
             d_k, pose_k = self._past[k]
             if not len(sel) or d_k is None:
                 continue
             X, ok = lift(hist[sel, k], d_k, K, o.depth_min, o.depth_max)
-            T = np.linalg.inv(pose) @ pose_k  # current camera <- camera k + 1 frames back
+            if pose_inv is None:
+                pose_inv = np.linalg.inv(pose)
+            T = pose_inv @ pose_k  # current camera <- camera k + 1 frames back
             Y = X @ T[:3, :3].T + T[:3, 3]
             u, v, front = project(Y, K)
             good = ok & front
