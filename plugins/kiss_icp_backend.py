@@ -356,7 +356,6 @@ class KissICPOdometry:
         self._origin = None  # world pose of the first frame (kiss-icp's frame 0)
         self._since_map = 0  # registered frames since the last one added to the local map
         self._trials: list[tuple] = []  # this frame's trial_pose results: (frame index, static mask, points, alignment)
-        self.correction_m = 0.0  # the last registered frame's ICP correction of its initial guess (translation, metres)
 
     def kiss_config(self):
         """The :class:`kiss_icp.config.KISSConfig` these options stand for."""
@@ -436,7 +435,7 @@ class KissICPOdometry:
         k = self._kiss
         ok = len(pts) >= self.cfg.min_points
         if ok:
-            ok, step = self._register(pts, *self._prior(ctx, frame), aligned)
+            ok, step, correction = self._register(pts, *self._prior(ctx, frame), aligned)
             if not ok:
                 log.warning("kiss_icp: implausible step of %.2f m at frame %s; coasting on the motion model", step, frame.stamp_name)
         else:
@@ -446,7 +445,7 @@ class KissICPOdometry:
         pose = self._origin @ k.last_pose
         ctx.metrics["kiss_icp_points"] = float(len(pts))
         if ok:  # how far ICP's pose lay from where it started (the tracks' motion, or constant velocity)
-            ctx.metrics["kiss_icp_correction_m"] = self.correction_m
+            ctx.metrics["kiss_icp_correction_m"] = correction
         return PoseEstimate(frame.timestamp, pose, self.name, ok, {"points": int(len(pts))})
 
     def _align(self, pts: np.ndarray, delta: np.ndarray | None, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -469,8 +468,9 @@ class KissICPOdometry:
         pose = pose_toward(guess, icp, gain) if np.all(np.isfinite(icp)) else icp
         return guess, pose, frame_down, icp
 
-    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, gain: float = 1.0, aligned: tuple | None = None) -> tuple[bool, float]:
-        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result.
+    def _register(self, pts: np.ndarray, delta: np.ndarray | None = None, gain: float = 1.0, aligned: tuple | None = None) -> tuple[bool, float, float]:
+        """One step of :meth:`KissICP.register_frame`, with the map update gated on a plausible result:
+        whether it was taken, the length of its step and ICP's correction of the initial guess (translation, metres; 0 where not taken).
 
         :param delta: the frame-to-frame motion to start from (``T_prev_cur``; default: the last one, constant velocity).
         :param gain: the part of the way from the guess to ICP's pose (:meth:`_align`).
@@ -480,17 +480,16 @@ class KissICPOdometry:
         step = np.linalg.inv(k.last_pose) @ new_pose
         jump = float(np.linalg.norm(step[:3, 3]))
         if not np.all(np.isfinite(new_pose)) or jump > self.cfg.max_step_m:
-            return False, jump
+            return False, jump, 0.0
         correction = np.linalg.inv(guess) @ icp
         k.adaptive_threshold.update_model_deviation(correction)  # ICP's own correction sizes its correspondence threshold
-        self.correction_m = float(np.linalg.norm(correction[:3, 3]))
         self._since_map += 1
         if k.local_map.empty() or self._since_map >= self.cfg.map_every:
             k.local_map.update(frame_down, new_pose)
             self._since_map = 0
         k.last_delta = step
         k.last_pose = new_pose
-        return True, jump
+        return True, jump, float(np.linalg.norm(correction[:3, 3]))
 
 
 @hookimpl
