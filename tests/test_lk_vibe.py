@@ -611,13 +611,24 @@ def test_continuity_kernel_matches_the_numpy_definition():
     z = rng.uniform(1.0, 1.2, (13, 17)).astype(np.float32)
     z[rng.random(z.shape) < 0.1] = 0.0
     out = np.empty(z.shape, bool)
-    kernels.continuity(z, 0.02, 0.1, out)
-    thr = 0.02 + 0.1 * z
-    m = z > 0
-    m[:, :-1] &= np.abs(z[:, 1:] - z[:, :-1]) <= thr[:, :-1]
-    m[:-1, :] &= np.abs(z[1:, :] - z[:-1, :]) <= thr[:-1, :]
+    kernels.continuity(z, np.zeros((0, 0), bool), 0.02, 0.1, out)
+
+    def definition(z):
+        thr = 0.02 + 0.1 * z
+        m = z > 0
+        m[:, :-1] &= np.abs(z[:, 1:] - z[:, :-1]) <= thr[:, :-1]
+        m[:-1, :] &= np.abs(z[1:, :] - z[:-1, :]) <= thr[:-1, :]
+        return m
+
+    m = definition(z)
     assert 0.2 < m.mean() < 0.9
     np.testing.assert_array_equal(out, m)
+    # cut pixels count as pixels without depth, the depth itself untouched
+    cut = rng.random(z.shape) < 0.2
+    before = z.copy()
+    kernels.continuity(z, cut, 0.02, 0.1, out)
+    np.testing.assert_array_equal(out, definition(np.where(cut, np.float32(0), z)))
+    assert not out[cut].any() and np.array_equal(z, before)
 
 
 def test_rgbd_takes_its_tracks_and_pose_from_the_mask_blind_motion():

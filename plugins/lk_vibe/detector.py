@@ -370,7 +370,7 @@ class LKViBeDetector:
         cfg = self.cfg
         zc = np.ascontiguousarray(z, np.float32)
         m = np.empty(z.shape, bool)
-        kernels.continuity_cut(zc, np.ascontiguousarray(cut) if cut is not None else np.zeros((0, 0), bool), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
+        kernels.continuity(zc, np.ascontiguousarray(cut) if cut is not None else np.zeros((0, 0), bool), float(cfg.grow_abs_m), float(cfg.grow_rel), m)
         n, labels = cv2.connectedComponents(m.view(np.uint8), connectivity=4, ltype=cv2.CV_32S)
         if cut is None:
             self._uncut = (z, m, n, labels)  # z is held: no other array can take its id

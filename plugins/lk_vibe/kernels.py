@@ -9,8 +9,8 @@ as several full passes over the image or the sample stack.
 * :func:`depth_change`: the per-pixel rigid reprojection into a past frame and its two depth
   tests (the point moved in; the past frame confirms a static surface or did not see it), and
   optionally the colour the past frame shows there;
-* :func:`continuity` / :func:`continuity_cut`: the depth-continuity mask that depth growing
-  labels (with the cut pixels' depth taken as 0, without copying the depth);
+* :func:`continuity`: the depth-continuity mask that depth growing labels (with the cut
+  pixels' depth taken as 0, without copying the depth);
 * :func:`seeded_regions`: the labelled regions holding enough seeds, not too large, as a mask;
 * :func:`unknown_far`, :func:`finite_or_zero`: single-pass element-wise helpers (the
   depth-change window's input, the processing depth).
@@ -180,17 +180,11 @@ def depth_change(
 
 
 @njit(**_JIT)
-def continuity(z: np.ndarray, abs_m: float, rel: float, out: np.ndarray) -> None:
+def continuity(z: np.ndarray, cut: np.ndarray, abs_m: float, rel: float, out: np.ndarray) -> None:
     """``out[y, x]``: the pixel has depth and no step above ``abs_m + rel * z`` to its right
-    and lower neighbours (so 4-connected components of ``out`` are depth-continuous regions)."""
-    continuity_cut(z, np.zeros((0, 0), np.bool_), abs_m, rel, out)
-
-
-@njit(**_JIT)
-def continuity_cut(z: np.ndarray, cut: np.ndarray, abs_m: float, rel: float, out: np.ndarray) -> None:
-    """:func:`continuity` of ``z`` with the ``cut`` pixels' depth set to 0 (no depth: never
-    continuous, and a step from their neighbours); ``cut`` (0, 0): none. One pass, without
-    the cut copy of the depth."""
+    and lower neighbours (so 4-connected components of ``out`` are depth-continuous regions),
+    with the ``cut`` pixels' depth taken as 0 (no depth: never continuous, and a step from
+    their neighbours); ``cut`` (0, 0): none. One pass, without the cut copy of the depth."""
     H, W = z.shape
     with_cut = cut.shape[0] == H
     cur, below = np.empty(W, np.float32), np.empty(W, np.float32)  # the rows' depths, cut pixels at 0
