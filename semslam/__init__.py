@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from semslam.classes import BY_ID, BY_NAME, CLASSES, MOVING_CLASS_NAMES, THING_CLASSES, class_color, class_id, class_name
 from semslam.context import FrameContext, RunContext
 from semslam.errors import ConfigError, EvaluationError, FrameError, PluginError, SemslamError, SourceError, UnknownComponentError
-from semslam.geometry import assign, backproject, kdtree, label_image, motion_gain, partial_motion, pose_toward, project, start_pose, tracked_prior, transform
+from semslam.geometry import assign, backproject, kdtree, label_image, motion_gain, partial_motion, pose_toward, project, resize_nearest, start_pose, tracked_prior, transform
 from semslam.hookspecs import hookimpl
 from semslam.logitems import FrameLog
 from semslam.source import SequenceSource
@@ -133,6 +133,7 @@ __all__ = [
     "partial_motion",
     "pose_toward",
     "project",
+    "resize_nearest",
     "start_pose",
     "motion_gain",
     "tracked_prior",

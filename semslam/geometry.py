@@ -118,3 +118,21 @@ def tracked_prior(ctx, frame, gain: float, enabled: bool = True) -> tuple[np.nda
     if motion is None or not motion.ok:
         return None, 1.0
     return motion.T_prev_cur, motion_gain(gain, motion.scale * frame.depth.shape[1])
+
+
+def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` at ``size`` (width, height) by nearest neighbour: the pixels that
+    ``cv2.resize(..., interpolation=cv2.INTER_NEAREST)`` picks, ``image`` itself at its own
+    size. Where ``size`` divides the image by the same power of two both ways, OpenCV picks
+    pixel ``floor(k x) = k x``: every k-th row and column, returned as a strided view (no copy,
+    no resampling; the depth pyramids of the motion, the detectors and the guard)."""
+    import cv2
+
+    w, h = size
+    H, W = image.shape[:2]
+    if (W, H) == (w, h):
+        return image
+    k = W // w if w > 0 else 0
+    if k > 1 and k & (k - 1) == 0 and W == k * w and H == k * h:
+        return image[::k, ::k]
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)

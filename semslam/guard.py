@@ -79,6 +79,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from semslam.geometry import resize_nearest
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project, seen_through
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
@@ -253,7 +254,7 @@ class MaskGuard:
         size = (max(8, int(round(tsize[0] * f))), max(8, int(round(tsize[1] * f))))
         f = size[0] / tsize[0]  # guard pixels per motion pixel
         K = self.tracker.K.scaled(*size)
-        depth = cv2.resize(np.asarray(frame.depth, np.float32), size, interpolation=cv2.INTER_NEAREST)
+        depth = np.array(resize_nearest(frame.depth, size), dtype=np.float32)  # a copy of its own (kept for the next frames)
         valid = np.isfinite(depth) & (depth > self.tracker.opt.depth_min) & (depth < self.tracker.opt.depth_max)
         P = _down_mask(proposal, size)
         labels, areas = depth_segments(depth, valid, o.step_abs_m, o.step_rel)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from semslam.geometry import resize_nearest
 from semslam.types import Intrinsics
 
 
@@ -178,13 +179,10 @@ def seen_through(depth: np.ndarray, K: Intrinsics, T_old_cur: np.ndarray, old_de
 
 
 def _small_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``depth`` at ``size`` (nearest pixel, float32)."""
+    """``depth`` at ``size`` (nearest pixel, a float32 copy; ``depth`` itself at its own size)."""
     if (depth.shape[1], depth.shape[0]) == size:
         return depth
-    if depth.shape == (2 * size[1], 2 * size[0]):
-        # exactly half the size: INTER_NEAREST picks source pixel floor(2 x) = 2 x, i.e. every other row and column (a fresh contiguous copy, as the resize gives)
-        return np.ascontiguousarray(depth[::2, ::2], dtype=np.float32)
-    return cv2.resize(depth.astype(np.float32, copy=False), size, interpolation=cv2.INTER_NEAREST)
+    return np.ascontiguousarray(resize_nearest(depth, size), dtype=np.float32)
 
 
 def _lk_status(st: np.ndarray, pts: np.ndarray, win: int, size: tuple[int, int]) -> np.ndarray:

@@ -649,3 +649,17 @@ def test_the_pose_check_refuses_a_mask_that_steers_the_camera(tmp_path):
     g = runs["on"]["guard"]
     assert g["pose_checked"] >= 20 and g["pose_unmasked"] >= 0.9 * g["pose_checked"], g
     assert "pose_checked" not in runs["off"]["guard"] and "pose_checked" not in runs["none"].get("guard", {})  # no check without it, or without a mask
+
+
+def test_nearest_resize_picks_opencvs_pixels_and_strides_at_powers_of_two():
+    from semslam import resize_nearest
+
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 6.0, (480, 640)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    for size in ((320, 240), (160, 120), (80, 60), (200, 150), (640, 240)):
+        small = resize_nearest(depth, size)
+        np.testing.assert_array_equal(small, cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST))
+        # a power-of-two factor both ways is a view of the image's own pixels, any other a resampled copy
+        assert np.shares_memory(small, depth) == (size in ((320, 240), (160, 120), (80, 60)))
+    assert resize_nearest(depth, (640, 480)) is depth

@@ -42,7 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from semslam import DynamicMask, Frame, hookimpl, validate_options
+from semslam import DynamicMask, Frame, hookimpl, resize_nearest, validate_options
 
 from . import kernels
 from .config import KNNConfig, LKViBeConfig, LKViBeRGBDConfig, MOG2Config, PlainViBeConfig
@@ -328,12 +328,7 @@ class LKViBeDetector:
 
     def _depth_small(self, depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Depth at the processing resolution (nearest), 0 where invalid."""
-        w, h = size
-        if depth.shape == (2 * h, 2 * w):
-            d = depth[::2, ::2]  # the pixels INTER_NEAREST picks at an exact halving (floor(2 x)), without the copy
-        else:
-            d = depth if (depth.shape[1], depth.shape[0]) == size else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-        d = np.asarray(d, np.float32)
+        d = np.asarray(resize_nearest(depth, size), np.float32)  # at an exact halving a strided view, copied once below
         out = np.empty(d.shape, np.float32)
         kernels.finite_or_zero(d, out)
         return out
