@@ -125,7 +125,9 @@ def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     ``cv2.resize(..., interpolation=cv2.INTER_NEAREST)`` picks, ``image`` itself at its own
     size. Where ``size`` divides the image by the same power of two both ways, OpenCV picks
     pixel ``floor(k x) = k x``: every k-th row and column, returned as a strided view (no copy,
-    no resampling; the depth pyramids of the motion, the detectors and the guard)."""
+    no resampling; the depth pyramids of the motion, the detectors and the guard). A boolean
+    mask (which OpenCV does not take) is resized as its bytes, up or down: every value stays a
+    copy of a 0 or a 1."""
     import cv2
 
     w, h = size
@@ -135,4 +137,6 @@ def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     k = W // w if w > 0 else 0
     if k > 1 and k & (k - 1) == 0 and W == k * w and H == k * h:
         return image[::k, ::k]
+    if image.dtype == bool:
+        return cv2.resize(np.ascontiguousarray(image).view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)

@@ -148,13 +148,6 @@ def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) ->
     return cv2.resize(mask.view(np.uint8) * np.uint8(255), size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
 
 
-def _up_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    h, w = shape
-    if mask.shape == (h, w):
-        return mask
-    return cv2.resize(np.ascontiguousarray(mask).view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)  # nearest: every value a copy of a 0 or a 1
-
-
 def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """Column and row, on the guard's ``w x h`` grid, of track positions ``uv`` (motion px; ``f``: guard px per motion px)."""
     u = np.clip(np.rint((uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
@@ -454,14 +447,14 @@ class MaskGuard:
         # the full-size mask: the proposal where it is kept, whole dynamic segments added
         final_small = dyn_px | keep_px
         full = proposal.shape
-        kept_region = _up_mask(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full)
+        kept_region = resize_nearest(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full[::-1])
         added = dyn_px  # what is masked at full size beyond the proposal: whole dynamic segments ...
         if o.memory_out and not segmented:
             shown = remembered & keep_px & ~P  # ... and the memory's pixels beside the proposal, still there
             if left is not None:
                 shown &= ~left
             added = dyn_px | shown
-        mask = (proposal & kept_region) | _up_mask(added, full)  # one upsampling: nearest-neighbour upsampling commutes with the union
+        mask = (proposal & kept_region) | resize_nearest(added, full[::-1])  # one upsampling: nearest-neighbour upsampling commutes with the union
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only
         # extended the claim
@@ -558,7 +551,7 @@ class MaskGuard:
             added += 1
         if not added:
             return decision
-        mask = decision.mask | _up_mask(small & ~rec.final, decision.mask.shape)
+        mask = decision.mask | resize_nearest(small & ~rec.final, decision.mask.shape[::-1])
         counts = dict(decision.counts)
         counts["revised"] = counts.get("revised", 0) + added
         share = float((rec.valid & ~small).sum()) / nvalid

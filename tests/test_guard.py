@@ -663,3 +663,17 @@ def test_nearest_resize_picks_opencvs_pixels_and_strides_at_powers_of_two():
         # a power-of-two factor both ways is a view of the image's own pixels, any other a resampled copy
         assert np.shares_memory(small, depth) == (size in ((320, 240), (160, 120), (80, 60)))
     assert resize_nearest(depth, (640, 480)) is depth
+
+
+def test_nearest_resize_of_a_boolean_mask_up_and_down():
+    from semslam import resize_nearest
+
+    rng = np.random.default_rng(4)
+    mask = rng.random((120, 160)) < 0.3
+    for size in ((640, 480), (320, 240), (250, 130), (80, 60)):
+        out = resize_nearest(mask, size)
+        assert out.dtype == bool and out.shape == size[::-1]
+        np.testing.assert_array_equal(out, cv2.resize(mask.view(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0)
+    # an exact upsampling repeats each pixel k times both ways; a strided (non-contiguous) mask is taken too
+    np.testing.assert_array_equal(resize_nearest(mask, (640, 480)), mask.repeat(4, 0).repeat(4, 1))
+    np.testing.assert_array_equal(resize_nearest(mask[:, ::2], (320, 480)), mask[:, ::2].repeat(4, 0).repeat(4, 1))

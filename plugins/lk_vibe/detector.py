@@ -66,13 +66,6 @@ def _downscale(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
-def _upscale_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    h, w = shape
-    if mask.shape == (h, w):
-        return mask
-    return cv2.resize(mask.view(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).view(bool)
-
-
 class LKViBeDetector:
     """LK global-motion compensation + ViBe+ background subtraction (moving-camera motion
     detector): the seed paper's Algorithm 1, on colour alone. It uses no camera pose, only
@@ -244,7 +237,7 @@ class LKViBeDetector:
                 cv2.circle(near, (int(x), int(y)), cfg.outlier_radius_px, 1, -1)
             support = cv2.dilate(fg.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
             final = final | (near & support).view(bool)
-        out = _upscale_mask(final, rgb.shape[:2])
+        out = resize_nearest(final, rgb.shape[1::-1])
         if self.frames <= cfg.warmup_frames:
             out = np.zeros_like(out)
 
@@ -630,7 +623,7 @@ class PlainViBeDetector:
 
     def detect(self, rgb: np.ndarray) -> np.ndarray:
         img = _downscale(rgb, _processing_size(rgb.shape[:2], self.cfg.process_scale))
-        return _upscale_mask(self.vibe.apply(img).segmentation, rgb.shape[:2])
+        return resize_nearest(self.vibe.apply(img).segmentation, rgb.shape[1::-1])
 
     @hookimpl
     def semslam_detect_dynamic(self, frame: Frame, ctx: Any) -> DynamicMask:
@@ -651,7 +644,7 @@ class _OpenCVSubtractor:
     def detect(self, rgb: np.ndarray) -> np.ndarray:
         img = _downscale(rgb, _processing_size(rgb.shape[:2], self.cfg.process_scale))
         fg = self.sub.apply(img, learningRate=self.cfg.learning_rate)
-        return _upscale_mask(fg > 200, rgb.shape[:2])  # 255 = foreground, 127 = shadow
+        return resize_nearest(fg > 200, rgb.shape[1::-1])  # 255 = foreground, 127 = shadow
 
     @hookimpl
     def semslam_detect_dynamic(self, frame: Frame, ctx: Any) -> DynamicMask:
