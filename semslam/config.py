@@ -178,6 +178,10 @@ class GuardOptions(_Model):
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     memory_out: bool = True  # the memory's carried pixels beside static evidence join the mask (false: they are only carried on); this and memory_depth: runs without a segmenter only
     memory_depth: float = Field(0.05, ge=0)  # ... except where the depth seen now is at most this fraction beyond the carried depth (the mover is still there; farther: it left; 0: all goes)
+    uncovered_gap_m: float = Field(
+        0.08, ge=0
+    )  # a masked pixel where the last frame's mask, carried here, lay on a surface nearer than the one seen now by more than this (+ uncovered_gap_rel x depth) is background a mover uncovered: not masked (0: off; needs memory; off with a segmenter in the run, whose fuser has fusion.trail_px) ...
+    uncovered_gap_rel: float = Field(0.05, ge=0)
     beside_px: int = Field(0, ge=0)  # static tracks count as beside the carried mask (and end its hold) only this far outside it (guard px; its rim may fall just outside)
     lookahead: int | None = Field(
         None, ge=0, le=30

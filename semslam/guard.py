@@ -29,6 +29,15 @@ regions of the depth image bounded by depth discontinuities — not per pixel:
   F1 on the evaluation kinds). A segment masked whole
   stays whole while the proposal covers more than ``continue_cover`` of it and no track on it
   is confirmed static (``continue_fill``);
+* **uncovered** (``uncovered_gap_m``): a masked pixel where the last frame's final mask,
+  carried into this frame by the memory's warp, lies on a surface nearer than what is seen now
+  by more than ``uncovered_gap_m`` + ``uncovered_gap_rel`` x its depth is background that a
+  mover left uncovered: it is not masked, nor carried on (the proposal's own pixels there go
+  too, where their depth is the uncovered one: not a mover's edge that shares the guard
+  pixel). A depth-change detector fires on it, and a fill or the memory would keep it for many
+  frames (the trail of a sliding panel). It needs the memory (``memory``). With a segmenter in
+  the run it stays off: the fuser drops the motion behind its movers itself (``fusion.trail_px``),
+  and there it lowered the tuning set's fused mask F1 a little;
 * **look-ahead** (``lookahead``, the pipeline's first ``lookahead_frames`` frames): a frame is
   re-decided (:meth:`MaskGuard.revise`) once the next frames are checked: its segments whose
   tracks then moved off the camera motion are added, whole when that evidence reaches far
@@ -83,7 +92,7 @@ from semslam.geometry import resize_nearest
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project, seen_through
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
-COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released", "specks")
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released", "specks", "uncovered")
 QUIET_NEVER = 1000  # the quiet count of a masked pixel that never showed motion evidence
 SPECK_AREA = 640 * 480  # the image area guard.min_piece_px and min_piece_px_segmented are given for (scaled to the input's)
 
@@ -146,6 +155,25 @@ def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) ->
     if (mask.shape[1], mask.shape[0]) == size:
         return mask.copy()
     return cv2.resize(mask.view(np.uint8) * np.uint8(255), size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
+
+
+def _at_depth(small: np.ndarray, small_depth: np.ndarray, depth: np.ndarray, abs_m: float, rel: float) -> np.ndarray:
+    """The full-size pixels under the pixels of the guard-size mask ``small`` (nearest-neighbour
+    upsampling) whose own ``depth`` lies within ``abs_m + rel * d`` of that guard pixel's depth
+    ``d``; worked out on those pixels only where the guard size divides the full one."""
+    H, W = depth.shape
+    h, w = small.shape
+    if H % h or W % w:
+        d = resize_nearest(np.where(small, small_depth, np.float32(0)), (W, H))
+        return (d > 0) & (np.abs(depth - d) <= abs_m + rel * d)
+    out = np.zeros(depth.shape, bool)
+    gy, gx = np.nonzero(small)
+    ky, kx = H // h, W // w
+    rows, cols = np.broadcast_arrays(gy[:, None, None] * ky + np.arange(ky)[None, :, None], gx[:, None, None] * kx + np.arange(kx)[None, None, :])
+    d = small_depth[gy, gx][:, None, None]
+    near = (d > 0) & (np.abs(depth[rows, cols] - d) <= abs_m + rel * d)
+    out[rows[near], cols[near]] = True
+    return out
 
 
 def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
@@ -234,7 +262,7 @@ class MaskGuard:
             motion detector's mask): the pieces the dense check may release (``dense_release``)
             and the speck rule leaves alone (``min_piece_px``). None: no such pixels.
         :param segmented: the run has a segmenter (``yolact``): the memory's depth rules
-            (``memory_depth``, ``memory_out``) stay off, as measured (see the option), and a
+            (``memory_depth``, ``memory_out``) and the uncovered rule stay off, as measured (see the options), and a
             piece no instance or moving track vouches for must reach ``min_piece_px_segmented``.
         """
         if exact or frame.depth is None or motion is None:
@@ -432,6 +460,17 @@ class MaskGuard:
                     dyn_px = dyn[labels] & (labels > 0)
                     loss = float((dyn_px[vi, ui] & on).sum()) / max(total_on, 1)
                 share = static_share()
+        # uncovered: a masked pixel where the last frame's mask, carried here with the mask-blind
+        # motion (the memory's warp), lay on a surface far nearer than what is seen now is the
+        # background a mover just left uncovered: static, whatever the claims around it say
+        uncovered = None
+        if o.uncovered_gap_m > 0 and pred is not None and motion.ok and not segmented:
+            found = (dyn_px | keep_px) & valid & (pred > 0) & (depth > pred + (o.uncovered_gap_m + o.uncovered_gap_rel * pred))
+            if found.any():
+                uncovered = found
+                counts["uncovered"] = int(found.sum())
+                dyn_px &= ~found
+                keep_px &= ~found
         # specks: a small piece of the mask that no track off the camera motion and no pixel
         # only a segmenter claims vouches for is noise (a colour or depth flicker), not a mover
         min_piece = (o.min_piece_px_segmented if segmented else o.min_piece_px) * P.size / SPECK_AREA  # guard px (the limits are set for 640 x 480)
@@ -448,6 +487,8 @@ class MaskGuard:
         final_small = dyn_px | keep_px
         full = proposal.shape
         kept_region = resize_nearest(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full[::-1])
+        if uncovered is not None:  # the proposal's own pixels there go too, those at the depth found uncovered (not a mover's edge in the same guard pixel)
+            kept_region &= ~_at_depth(uncovered, depth, frame.depth, o.step_abs_m, o.step_rel)
         added = dyn_px  # what is masked at full size beyond the proposal: whole dynamic segments ...
         if o.memory_out and not segmented:
             shown = remembered & keep_px & ~P  # ... and the memory's pixels beside the proposal, still there

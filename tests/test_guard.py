@@ -283,6 +283,45 @@ def test_the_memory_keeps_a_mover_the_detector_loses_while_it_moves_on():
         assert max(f1(lost[i].mask, frames[i].gt_dynamic) for i in later) < 0.4, off
 
 
+def test_the_background_a_mover_uncovers_is_not_masked():
+    # a fast panel (6 cm a frame) slides right over the wall; the detector claims the panel and the
+    # strip of wall it left uncovered since the last frame (a depth-change detector sees both)
+    frames = sequence(12, panel_step=0.06)
+    trail = [np.zeros_like(frames[0].gt_dynamic)] + [p.gt_dynamic & ~f.gt_dynamic for p, f in zip(frames, frames[1:])]
+    props = [f.gt_dynamic | t for f, t in zip(frames, trail)]
+    later = range(3, len(frames))
+    assert all(trail[i].sum() > 1000 for i in later)
+
+    def kept(decisions):
+        return [float((decisions[i].mask & trail[i]).sum()) / trail[i].sum() for i in later]
+
+    off = _run_guard(frames, props, uncovered_gap_m=0.0)
+    assert min(kept(off)) == 1.0 and not any(d.counts["uncovered"] for d in off)
+    on = _run_guard(frames, props, uncovered_gap_m=0.08, uncovered_gap_rel=0.05)
+    assert max(kept(on)) < 0.45 and all(on[i].counts["uncovered"] > 0 for i in later)  # the strip's guard pixels (4 px each) that lie wholly on the wall
+    # with a segmenter in the run the rule is off (its fuser has a trail rule of its own)
+    assert kept(_run_guard(frames, props, segmented=True)) == kept(_run_guard(frames, props, segmented=True, uncovered_gap_m=0.0))
+    # the panel itself stays masked, every pixel of it
+    assert min(f1(on[i].mask, frames[i].gt_dynamic) for i in later) >= min(f1(off[i].mask, frames[i].gt_dynamic) for i in later)
+    assert all((on[i].mask & frames[i].gt_dynamic).sum() == (off[i].mask & frames[i].gt_dynamic).sum() for i in later)  # its trailing edge too, where a guard pixel holds both
+
+
+def test_the_uncovered_pixels_at_full_size_are_those_at_the_guard_pixels_depth():
+    from semslam import resize_nearest
+    from semslam.guard import _at_depth
+
+    rng = np.random.default_rng(0)
+    for (h, w), (H, W) in (((120, 160), (480, 640)), ((100, 133), (480, 640))):
+        small = np.zeros((h, w), bool)
+        small[rng.integers(0, h, 30), rng.integers(0, w, 30)] = True
+        small_depth = rng.uniform(0.5, 4, (h, w)).astype(np.float32)
+        depth = resize_nearest(small_depth, (W, H)) + rng.normal(0, 0.05, (H, W)).astype(np.float32)
+        d_up = resize_nearest(np.where(small, small_depth, np.float32(0)), (W, H))
+        full = (d_up > 0) & (np.abs(depth - d_up) <= 0.03 + 0.03 * d_up)  # the whole frame upsampled
+        assert 0 < full.sum() < (d_up > 0).sum()  # the noisy depth leaves some of each block out
+        np.testing.assert_array_equal(_at_depth(small, small_depth, depth, 0.03, 0.03), full)
+
+
 def test_a_piece_is_released_only_on_tracks_that_settled():
     # the panel slides along a static ledge at its own depth (never filled whole: its proposal is
     # judged piece by piece) for 8 frames, then stands; a detector claims it whole throughout.
