@@ -157,23 +157,23 @@ def _down_mask(mask: np.ndarray, size: tuple[int, int], any_px: bool = False) ->
     return cv2.resize(mask.view(np.uint8) * np.uint8(255), size, interpolation=cv2.INTER_AREA) >= (1 if any_px else 96)
 
 
-def _at_depth(small: np.ndarray, small_depth: np.ndarray, depth: np.ndarray, abs_m: float, rel: float) -> np.ndarray:
-    """The full-size pixels under the pixels of the guard-size mask ``small`` (nearest-neighbour
-    upsampling) whose own ``depth`` lies within ``abs_m + rel * d`` of that guard pixel's depth
-    ``d``; worked out on those pixels only where the guard size divides the full one."""
+def _at_depth(small: np.ndarray, small_depth: np.ndarray, depth: np.ndarray, abs_m: float, rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rows and columns of the full-size pixels under the pixels of the guard-size mask
+    ``small`` (nearest-neighbour upsampling) whose own ``depth`` lies within ``abs_m + rel * d`` of
+    that guard pixel's depth ``d``; worked out on those pixels only where the guard size divides
+    the full one."""
     H, W = depth.shape
     h, w = small.shape
     if H % h or W % w:
         d = resize_nearest(np.where(small, small_depth, np.float32(0)), (W, H))
-        return (d > 0) & (np.abs(depth - d) <= abs_m + rel * d)
-    out = np.zeros(depth.shape, bool)
+        return np.nonzero((d > 0) & (np.abs(depth - d) <= abs_m + rel * d))
     gy, gx = np.nonzero(small)
     ky, kx = H // h, W // w
-    rows, cols = np.broadcast_arrays(gy[:, None, None] * ky + np.arange(ky)[None, :, None], gx[:, None, None] * kx + np.arange(kx)[None, None, :])
+    rows = (gy * ky)[:, None, None] + np.arange(ky)[None, :, None]  # n x ky x 1
+    cols = (gx * kx)[:, None, None] + np.arange(kx)[None, None, :]  # n x 1 x kx
     d = small_depth[gy, gx][:, None, None]
     near = (d > 0) & (np.abs(depth[rows, cols] - d) <= abs_m + rel * d)
-    out[rows[near], cols[near]] = True
-    return out
+    return np.broadcast_to(rows, near.shape)[near], np.broadcast_to(cols, near.shape)[near]
 
 
 def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
@@ -488,7 +488,7 @@ class MaskGuard:
         full = proposal.shape
         kept_region = resize_nearest(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full[::-1])
         if uncovered is not None:  # the proposal's own pixels there go too, those at the depth found uncovered (not a mover's edge in the same guard pixel)
-            kept_region &= ~_at_depth(uncovered, depth, frame.depth, o.step_abs_m, o.step_rel)
+            kept_region[_at_depth(uncovered, depth, frame.depth, o.step_abs_m, o.step_rel)] = False
         added = dyn_px  # what is masked at full size beyond the proposal: whole dynamic segments ...
         if o.memory_out and not segmented:
             shown = remembered & keep_px & ~P  # ... and the memory's pixels beside the proposal, still there

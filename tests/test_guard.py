@@ -319,7 +319,9 @@ def test_the_uncovered_pixels_at_full_size_are_those_at_the_guard_pixels_depth()
         d_up = resize_nearest(np.where(small, small_depth, np.float32(0)), (W, H))
         full = (d_up > 0) & (np.abs(depth - d_up) <= 0.03 + 0.03 * d_up)  # the whole frame upsampled
         assert 0 < full.sum() < (d_up > 0).sum()  # the noisy depth leaves some of each block out
-        np.testing.assert_array_equal(_at_depth(small, small_depth, depth, 0.03, 0.03), full)
+        got = np.zeros(depth.shape, bool)
+        got[_at_depth(small, small_depth, depth, 0.03, 0.03)] = True
+        np.testing.assert_array_equal(got, full)
 
 
 def test_a_piece_is_released_only_on_tracks_that_settled():
