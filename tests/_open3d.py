@@ -7,15 +7,14 @@ from functools import lru_cache
 import numpy as np
 
 
-@lru_cache(maxsize=None)
-def open3d_repeats_exactly(tries: int = 32) -> bool:
+@lru_cache(maxsize=1)
+def open3d_repeats_exactly() -> bool:
     """Whether Open3D's RGB-D odometry, on one thread, gives the same pose for the same two frames
-    wherever its buffers lie (``tries`` placements, stopping at the first that differs). On some
-    CPUs (an AMD EPYC with AVX2 and no AVX-512) its kernels' sums depend on the buffers'
-    addresses, and the pose differs in the eighth decimal from one allocation to the next:
-    ``deterministic`` runs then repeat Open3D only to the last bits. A probe can miss that (every
-    placement it tried summed alike): a test that finds its runs apart asks again with more
-    tries before it calls them wrong (:func:`open3d_runs_may_differ`)."""
+    wherever its buffers lie (256 placements, stopping at the first that differs). On some CPUs
+    (an AMD EPYC with AVX2 and no AVX-512) its kernels' sums depend on the buffers' addresses,
+    and the pose differs in the eighth decimal from one allocation to the next: ``deterministic``
+    runs then repeat Open3D only to the last bits. A few placements can all sum alike, so the
+    tests ask only once their own runs came out apart, and then try many."""
     import open3d as o3d
 
     from semslam.config import SyntheticOptions
@@ -41,7 +40,7 @@ def open3d_repeats_exactly(tries: int = 32) -> bool:
     o3d.utility.set_max_threads(1)
     try:
         poses, keep, pair = [], [], None
-        for i in range(tries):
+        for i in range(256):
             keep.append(o3d.core.Tensor(np.zeros(1 + 7 * i + (i % 4) * 40_000, np.float32)))  # each pair of frames, and Open3D's own buffers, land elsewhere in the heap ...
             pair = rgbd(f1, i % 16), rgbd(f0, (i * 5) % 16)  # ... beside the last one, still held
             res = od.rgbd_odometry_multi_scale(*pair, K, o3d.core.Tensor(np.eye(4)), 1.0, 6.0, crit, od.Method.Hybrid)
@@ -51,10 +50,3 @@ def open3d_repeats_exactly(tries: int = 32) -> bool:
     finally:
         o3d.utility.set_max_threads(before)
     return np.array_equal(poses[0], poses[-1])
-
-
-def open3d_runs_may_differ() -> bool:
-    """For a test whose Open3D runs came out apart in the last bits: whether this CPU's Open3D
-    does that by itself (a probe of 256 placements finds two poses apart). False means Open3D
-    repeats exactly here, so the runs should have too."""
-    return not open3d_repeats_exactly(256)

@@ -13,7 +13,7 @@ from semslam.apps.compare import CachedSource
 from semslam.config import SyntheticOptions, build_config
 from semslam.errors import ConfigError
 from semslam.trajectory import read_trajectory
-from tests._open3d import open3d_runs_may_differ
+from tests._open3d import open3d_repeats_exactly
 
 
 def _run(tmp_path, name, **kw):
@@ -215,7 +215,7 @@ def test_deterministic_runs_repeat_exactly_and_leave_open3d_as_they_found_it(tmp
     same = lambda rs: all(np.array_equal(rs[0][0], p) for p, _ in rs[1:])  # noqa: E731
     assert same(runs["kiss_icp"])  # every stage before the odometry repeats exactly, and KISS-ICP does
     if not same(runs["open3d"]):  # where Open3D's own sums depend on its buffers' addresses, one thread repeats them only to the last bits
-        assert open3d_runs_may_differ(), "Open3D repeats exactly on this CPU, but the runs came out apart"
+        assert not open3d_repeats_exactly(), "Open3D repeats exactly on this CPU, but the runs came out apart"
         ates = [a for _, a in runs["open3d"]]
         assert max(ates) - min(ates) < 0.002, ates
 

@@ -11,7 +11,7 @@ import pytest
 from semslam.apps.compare import CSV_COLUMNS, compare, parse_detector_sets, read_csv, source_names
 from semslam.errors import ConfigError, SemslamError, UnknownComponentError
 from semslam.recording import read_entities
-from tests._open3d import open3d_runs_may_differ
+from tests._open3d import open3d_repeats_exactly
 
 PROBE = "tests.plugins.probe"
 COMBOS = [("none", "open3d"), ("none", "ground_truth"), ("oracle", "open3d"), ("oracle", "ground_truth")]
@@ -85,7 +85,7 @@ def test_worker_processes_give_the_same_numbers(sequential, tmp_path):
     assert a.keys() == b.keys()
     # where Open3D's own sums depend on its buffers' addresses, its runs agree only to the last bits
     apart = [key for key in a if key[1] == "open3d" and any(a[key][k] != b[key][k] for k in NUMBERS)]
-    loose = bool(apart) and open3d_runs_may_differ()
+    loose = bool(apart) and not open3d_repeats_exactly()
     for key in a:
         assert b[key]["status"] == "ok", b[key]["error"]
         tol = 0.01 if loose and key[1] == "open3d" else 1e-12  # the pose 6 frames in: 0.1 % apart in rotation error (RPE) between two runs
