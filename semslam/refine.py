@@ -67,11 +67,11 @@ def snap_to_depth(mask: np.ndarray, depth: np.ndarray | None, opt: RefineOptions
     inner = cv2.erode(mu, k, borderType=cv2.BORDER_REPLICATE) > 0
     outer = cv2.dilate(mu, k, borderType=cv2.BORDER_REPLICATE) == 0
     band = ~inner & ~outer & valid
-    yx = cv2.findNonZero(band.view(np.uint8))  # (x, y) in row-major order, as np.nonzero gives them, in a fraction of its time
-    if yx is None:
+    xy = cv2.findNonZero(band.view(np.uint8))  # (x, y) in row-major order, as np.nonzero gives them, in a fraction of its time
+    if xy is None:
         return Snap(mask, None, None)
-    yx = yx.reshape(-1, 2)
-    by, bx = yx[:, 1], yx[:, 0]
+    xy = xy.reshape(-1, 2)
+    bx, by = xy[:, 0], xy[:, 1]
     # the window's sums at half size (the window spans 2 (band_px + window_px) + 1 pixels),
     # read back at the band's pixels only
     vin = (inner & valid).astype(np.float32)
