@@ -98,8 +98,9 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
         return [(kind, bg, {"folder": str(data / bg)}) for kind in kinds for bg in bset.backgrounds]
     for kind in kinds:
         for bg in bset.backgrounds:
+            base, stride = split_stride(bg)
             block = len(full.kinds) * len(full.backgrounds)
-            seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(bg)
+            seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
             if seed not in bset.seeds:
                 raise SystemExit(f"seed {seed} is outside the {bset.name} seeds ({bset.seeds.start}-{bset.seeds.stop - 1}): --draw {draw} is too large")
             opts: dict = {"movers": [kind], "seed": seed, "frames": frames}
@@ -107,10 +108,23 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
                 opts.update(width=size[0], height=size[1])
                 label = f"synthetic/{seed}"
             else:
-                opts["background"] = str(data / bg)
+                opts["background"] = str(data / base)
+                if stride > 1:
+                    opts["background_stride"] = stride
                 label = f"{bg}/{seed}"
             out.append((kind, label, opts))
     return out
+
+
+def split_stride(background: str) -> tuple[str, int]:
+    """``NAME@N`` (every N-th frame of the real background NAME: a camera N times as fast, the
+    same seed and movers as NAME) as ``(NAME, N)``; any other name as ``(name, 1)``."""
+    name, at, n = background.partition("@")
+    if not at:
+        return background, 1
+    if not n.isdigit() or int(n) < 1 or name == "synthetic":
+        raise SystemExit(f"background {background!r}: expected NAME@N, a real background and a whole stride of at least 1")
+    return name, int(n)
 
 
 def _median(values: list[float]) -> float | None:
@@ -228,7 +242,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--odometry", default=None, help=f"backends, comma separated (default {DEFAULT_ODOMETRY}, and orbslam3 when installed)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per combination (default 1)")
     ap.add_argument("--draw", type=int, default=0, help="another draw of the set's sequences: each (kind, background) pair takes the seed this many blocks on (default 0; tuning has 8 draws, 0-7)")
-    ap.add_argument("--backgrounds", default=None, help="only these backgrounds of the set, comma separated (synthetic, 7scenes_100-199, ...)")
+    ap.add_argument(
+        "--backgrounds",
+        default=None,
+        help="only these backgrounds of the set, comma separated (synthetic, 7scenes_100-199, ...; NAME@N: the real background NAME at every N-th frame, a camera N times as fast, with the seeds and movers of NAME)",
+    )
     ap.add_argument("--size", type=parse_size, default=(640, 480), help="synthetic rooms' image size WxH (default 640x480)")
     ap.add_argument("--data", type=Path, default=DATA, help="folder holding the real static backgrounds")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "semslam-bench-rejection", help="comparison folders, one per sequence")
@@ -259,7 +277,9 @@ def main(argv: list[str] | None = None) -> int:
         bset = SETS[name]
         if a.backgrounds:
             keep = parse_names(a.backgrounds, "--backgrounds")
-            bset = BenchSet(bset.name, bset.kinds, tuple(b for b in bset.backgrounds if b in keep), bset.seed, bset.seeds)
+            # NAME@N: a set's real background NAME at every N-th frame (a faster camera)
+            strided = tuple(b for b in keep if "@" in b and split_stride(b)[0] in bset.backgrounds)
+            bset = BenchSet(bset.name, bset.kinds, tuple(b for b in bset.backgrounds if b in keep) + strided, bset.seed, bset.seeds)
         kinds = [k for k in (wanted or bset.kinds) if k in bset.kinds]
         skipped = [k for k in wanted or [] if k not in bset.kinds]
         if skipped:

@@ -111,6 +111,7 @@ class SyntheticOptions(_Model):
     office_chairs: int = Field(0, ge=0)  # swivel office chairs placed after the furniture (class chair; hard negatives for a person detector)
     loop: bool = False  # camera trajectory returns to its start (loop closure tests)
     background: str | None = None  # a real static TUM-layout folder to composite movers into
+    background_stride: int = Field(1, ge=1)  # compositing: every n-th frame of that folder (2: a camera twice as fast, footage at half the rate; the movers keep to the frames' time stamps)
     mover_distance: tuple[float, float] | None = None  # compositing: walk this far (m) ahead of the first view; default from the view
     movers: list[str] | None = None  # mover kinds of semslam.sim.catalogue, one mover each (e.g. [door_swing, person_pause]); None: `people` walkers and sometimes a dog
 

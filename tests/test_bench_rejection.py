@@ -37,6 +37,14 @@ def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
     assert all(o["seed"] in tune.seeds and o["seed"] not in firsts for _, _, o in drawn) and len({o["seed"] for _, _, o in drawn}) == len(drawn)
     with pytest.raises(SystemExit, match="--draw 8 is too large"):
         b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48), draw=8)
+    # NAME@N: the background at every N-th frame, with NAME's seeds
+    fast = b.sequences(b.BenchSet("tuning", tune.kinds, ("7scenes_000-099@2",), tune.seed, tune.seeds), list(tune.kinds), DATA, 8, (64, 48))
+    plain = [o for _, label, o in b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48)) if label.startswith("7scenes_000-099/")]
+    assert [o["seed"] for _, _, o in fast] == [o["seed"] for o in plain] and all(o["background_stride"] == 2 for _, _, o in fast)
+    assert all(o["background"] == p["background"] for (_, _, o), p in zip(fast, plain)) and fast[0][1].startswith("7scenes_000-099@2/")
+    for bad in ("synthetic@2", "7scenes_000-099@x", "7scenes_000-099@0"):
+        with pytest.raises(SystemExit, match="expected NAME@N"):
+            b.split_stride(bad)
     assert b.flags_for({"open3d": 0.0125}, {"open3d": 0.01}, {"open3d": 0.01}, "lk_vibe") == ["open3d > 1.1×none+1mm"]
     assert b.flags_for({"orbslam3": 0.016}, {"orbslam3": 0.02}, {"orbslam3": 0.01}, "lk_vibe") == ["orbslam3 > 1.5×oracle"]
     assert b.flags_for({"open3d": 0.0105}, {"open3d": 0.01}, {"open3d": 0.01}, "lk_vibe") == []

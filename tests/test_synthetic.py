@@ -275,6 +275,20 @@ def test_composite_into_real_frames(comp):
     assert occluded
 
 
+def test_a_strided_background_takes_every_nth_real_frame_with_its_pose(comp):
+    """``background_stride`` 2: the real frames 0, 2, 4, ... with their poses and time stamps (the
+    movers keep to the stamps), the same seed drawing the same movers."""
+    fast = SyntheticSequence(SyntheticOptions(seed=1, frames=6, people=2, background=str(SEVEN_SCENES), background_stride=2))
+    assert len(fast) == 6 and "every 2 frames" in fast.description
+    assert np.allclose(fast.poses, comp.poses[0:12:2])
+    assert np.allclose(fast.timestamps, comp.timestamps[0:12:2])
+    f = fast.frame(3)
+    assert f.rgb_name == comp.frame(6).rgb_name
+    real_rgb = cv2.imread(str(SEVEN_SCENES / "rgb" / f"{f.rgb_name}.png"))[:, :, ::-1]
+    assert np.array_equal(f.rgb[~f.gt_dynamic], real_rgb[~f.gt_dynamic])
+    assert [m.kind for m in fast._composite.movers] == [m.kind for m in comp._composite.movers]
+
+
 def _hidden_behind_real(comp, i, real_d) -> bool:
     from semslam.sim.movers import DynamicGeometry
 

@@ -159,6 +159,7 @@ def synth(
     people: int = typer.Option(2, "--people"),
     loop: bool = typer.Option(False, "--loop", help="Camera path returns to its start."),
     background: Optional[Path] = typer.Option(None, "--background", help="Composite movers into this real static TUM folder."),
+    background_stride: int = typer.Option(1, "--background-stride", help="Compositing: every n-th frame of the background folder (a faster camera)."),
     mover_distance: Optional[str] = typer.Option(None, "--mover-distance", help="Compositing: 'MIN,MAX' metres ahead of the first view."),
     fmt: str = typer.Option("tum", "--format", help="tum (folder with masks/, labels/, instances/), ros1 (.bag) or ros2 (bag folder)."),
     storage: str = typer.Option("sqlite3", "--storage", help="ROS2 bag storage: sqlite3 or mcap."),
@@ -176,7 +177,7 @@ def synth(
             md = tuple(float(x) for x in mover_distance.split(",")) if mover_distance else None
         except ValueError:
             raise SemslamError(f"--mover-distance {mover_distance!r}: expected MIN,MAX in metres") from None
-        options = dict(seed=seed, frames=frames, width=width, height=height, people=people, loop=loop, background=str(background) if background else None, mover_distance=md)
+        options = dict(seed=seed, frames=frames, width=width, height=height, people=people, loop=loop, background=str(background) if background else None, background_stride=background_stride, mover_distance=md)
         opts = validate_options(SyntheticOptions, options, "synth")
         seq = SyntheticSequence(opts)
         if fmt not in ("tum", "ros1", "ros2"):

@@ -80,7 +80,7 @@ class CompositeScene:
         if not folder.is_dir():
             raise SourceError(f"{folder}: not a folder; expected a static TUM-layout folder (rgb.txt, depth.txt, groundtruth.txt)")
         self.folder = folder
-        self.real = TumSequence(folder, SourceOptions(frames=opts.frames, prefetch=0))
+        self.real = TumSequence(folder, SourceOptions(frames=opts.frames, stride=opts.background_stride, prefetch=0))
         if self.real.gt_stamps is None:
             raise SourceError(f"{folder}: missing groundtruth.txt; compositing needs the real camera poses (camera-to-world)")
         keep = [i for i, (r, _) in enumerate(self.real._pairs) if self.real.pose_at(r.stamp) is not None]
@@ -114,7 +114,8 @@ class CompositeScene:
         who = f"{n_people} synthetic {'person' if n_people == 1 else 'people'} and {n_dogs} dog{'' if n_dogs == 1 else 's'}"
         if opts.movers is not None:
             who = f"synthetic movers ({catalogue.describe(self.movers) or 'none'})"
-        self.description = f"real static sequence {folder.name} ({len(self)} frames, {K.width}x{K.height}) with {who} composited, seed {opts.seed}"
+        every = f", every {opts.background_stride} frames" if opts.background_stride > 1 else ""
+        self.description = f"real static sequence {folder.name} ({len(self)} frames{every}, {K.width}x{K.height}) with {who} composited, seed {opts.seed}"
 
     def __len__(self) -> int:
         return len(self._index)
