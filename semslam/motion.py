@@ -53,6 +53,7 @@ class MotionOptions:
     depth_min: float = 0.1
     depth_max: float = 8.0
     history_cap: int = 10  # a track's static history counts for at most this many frames in the vote
+    aperture: bool = True  # a track is shown off the camera motion only by its error along what its LK window pins down (a stripe or a blurred edge weighs the error along it by the window's weaker gradient); off along a stripe alone, its verdict is unknown (0); the motion and the tracks' history are the same either way
     seed: int = 0
 
 
@@ -196,6 +197,45 @@ def _lk_status(st: np.ndarray, pts: np.ndarray, win: int, size: tuple[int, int])
     return (st.ravel() == 1) & (c[:, 0] >= -win) & (c[:, 0] < size[0]) & (c[:, 1] >= -win) & (c[:, 1] < size[1])
 
 
+def aperture_weights(grey: np.ndarray, uv: np.ndarray, win: int) -> np.ndarray:
+    """Per track the quadratic form ``(a, b, c)`` that measures its error ``(du, dv)`` as
+    ``a du^2 + 2 b du dv + c dv^2``: LK's normal matrix over the track's ``win`` x ``win``
+    window (the sums of the image gradients' products) divided by its larger eigenvalue.
+
+    A corner (two strong gradient directions) measures the plain squared distance; a point on a
+    stripe or a blurred edge, whose position along the stripe its window does not pin down (the
+    aperture problem: LK's error there is unbounded), measures that component only in the ratio of
+    the two eigenvalues. A track sliding along a stripe is then not taken for a mover, a mover
+    that crosses its stripes still is. Zero texture gives the plain distance.
+    """
+    h, w = grey.shape
+    r = win // 2
+    offs = np.arange(-r - 1, r + 2)  # the window and the one pixel around it the gradients need
+    ys = np.clip(np.rint(uv[:, 1]).astype(np.intp)[:, None] + offs, 0, h - 1)
+    xs = np.clip(np.rint(uv[:, 0]).astype(np.intp)[:, None] + offs, 0, w - 1)
+    P = grey[ys[:, :, None], xs[:, None, :]].astype(np.float32)  # (N, win + 2, win + 2)
+    dx = P[:, :, 2:] - P[:, :, :-2]  # 3 x 3 Sobel in each window, one axis at a time
+    gx = dx[:, :-2] + 2 * dx[:, 1:-1] + dx[:, 2:]
+    dy = P[:, 2:, :] - P[:, :-2, :]
+    gy = dy[:, :, :-2] + 2 * dy[:, :, 1:-1] + dy[:, :, 2:]
+    out = np.stack([(gx * gx).sum((1, 2)), (gx * gy).sum((1, 2)), (gy * gy).sum((1, 2))], 1)
+    a, b, c = out[:, 0], out[:, 1], out[:, 2]
+    half = 0.5 * (a + c)
+    lmax = half + np.sqrt(np.maximum(half * half - (a * c - b * b), 0.0))
+    flat = lmax <= 1e-6
+    out /= np.where(flat, 1.0, lmax)[:, None]
+    out[flat] = (1.0, 0.0, 1.0)
+    return out
+
+
+def _error2(du: np.ndarray, dv: np.ndarray, aperture: np.ndarray | None) -> np.ndarray:
+    """A track's squared image error: plain, or by its error form (:func:`aperture_weights`)."""
+    if aperture is None:
+        return du**2 + dv**2
+    a, b, c = aperture[:, 0], aperture[:, 1], aperture[:, 2]
+    return a * du * du + 2 * b * du * dv + c * dv * dv
+
+
 def _median(a: np.ndarray) -> float:
     """``np.median`` of a non-empty 1-D float array, bit for bit, without its generic machinery: the middle
     element of the sorted values or the mean (sum, then halved) of the middle two; nan where any value is nan."""
@@ -264,13 +304,23 @@ class MotionTracker:
             uv_prev, uv, age, moved, hist, ids = uv_prev[keep], p1[keep], self._age[keep], self._moved[keep], self._hist[keep], self._ids[keep]
             state = np.zeros(len(uv), np.int8)
             if dsmall is not None and self._depth is not None and len(uv) >= o.min_inliers:
-                T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved)
+                T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved, grey if o.aperture else None)
+            along = info.pop("along", np.zeros(len(uv), bool))
             if ok and o.baseline > 1:
                 far = self._baseline_outliers(uv, hist, dsmall, self.pose @ T)
+                c = np.flatnonzero(far & (state == 1)) if o.aperture else ()
+                if len(c):  # the aperture form, for the tracks the plain test takes off the motion
+                    along[c[~self._baseline_outliers(uv[c], hist[c], dsmall, self.pose @ T, aperture_weights(grey, uv[c], o.win_size))]] = True
                 info["baseline_outliers"] = int((far & (state == 1)).sum())
                 state[far & (state == 1)] = -1
             age = np.where(state == 1, age + 1, np.where(state == -1, 0, age))
             moved = np.where(state == -1, 0, moved + 1)
+            # the tracks' history (their votes in the next fits) keeps the plain verdict, so the motion
+            # is the same with the aperture form or without; the verdict shown is unknown for a track
+            # off the motion only along its stripe
+            if along.any():
+                info["along_stripe"] = int(along.sum())
+                state = np.where(along, np.int8(0), state)
         else:
             uv = np.zeros((0, 2), np.float32)
             uv_prev = uv
@@ -295,7 +345,9 @@ class MotionTracker:
         self._grey, self._depth = grey, dsmall
         return motion
 
-    def _fit(self, uv0, uv1, d0, d1, age, moved):
+    def _fit(self, uv0, uv1, d0, d1, age, moved, grey=None):
+        """The frame-to-frame motion and the tracks' verdicts; with ``grey`` (this image) ``info["along"]``
+        marks the tracks off the motion along their stripe alone (:func:`aperture_weights`)."""
         o, K = self.opt, self.K
         X0, ok0 = lift(uv0, d0, K, o.depth_min, o.depth_max)
         X1, ok1 = lift(uv1, d1, K, o.depth_min, o.depth_max)
@@ -352,7 +404,13 @@ class MotionTracker:
         tested = ok0  # a track with past depth is judged by reprojection (and 3D where the current depth is known)
         state[tested & mask] = 1
         state[tested & ~mask] = -1
-        return T, state, True, {"with_depth": int(len(idx)), "inliers": int(mask.sum())}
+        info = {"with_depth": int(len(idx)), "inliers": int(mask.sum())}
+        c = np.flatnonzero(tested & ~mask) if grey is not None else ()
+        if len(c):  # off along a stripe alone: on the motion by what its texture pins down
+            along = np.zeros(len(uv0), bool)
+            along[c[self._inliers_batch(T[None], X0[c], X1[c], ok0[c], ok1[c], uv1[c], o.inlier_drift_m, aperture_weights(grey, uv1[c], o.win_size))[0]]] = True
+            info["along"] = along
+        return T, state, True, info
 
     def _reprojection_error(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
         """Each previous point's distance (processing px) from its track under T_prev_cur ``T``."""
@@ -377,10 +435,11 @@ class MotionTracker:
             return T
         return np.linalg.inv(out)
 
-    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1, drift: float = 0.0):
+    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1, drift: float = 0.0, aperture: np.ndarray | None = None):
         """(B, N) bool: tracks consistent with each hypothesis T_prev_cur (``drift``: the
         tolerance grows by the shift that this error of the motion's translation gives a point
-        at its depth)."""
+        at its depth; ``aperture``: the tracks' error forms, :func:`aperture_weights`, else the
+        plain distance)."""
         o, K = self.opt, self.K
         # previous points in the current camera: R^T (X0 - t), as one batched product. X0 - t (float64, rounded to float32) is written
         # coordinate-major, from coordinate-major copies, through a transposed view: broadcasting over a trailing axis of 3 would run
@@ -389,7 +448,7 @@ class MotionTracker:
         np.subtract(np.ascontiguousarray(X0.T)[:, None, :], np.ascontiguousarray(Ts[:, :3, 3].T)[:, :, None], out=D.transpose(2, 0, 1))
         Xp = np.matmul(D, Ts[:, :3, :3].astype(np.float32))
         u, v, front = project(Xp, K)
-        e2 = (u - uv1[:, 0]) ** 2 + (v - uv1[:, 1]) ** 2
+        e2 = _error2(u - uv1[:, 0], v - uv1[:, 1], aperture)
         tol_px = _depth_tolerance(o.inlier_px, K, drift, Xp[..., 2])
         good = (e2 < tol_px**2) & front & ok0
         # the squared 3D distance, summed x + y + z in this order (as numpy's sum over the trailing axis of 3 adds them)
@@ -425,9 +484,10 @@ class MotionTracker:
             np.concatenate([ids, new_ids]),
         )
 
-    def _baseline_outliers(self, uv, hist, depth, pose):
+    def _baseline_outliers(self, uv, hist, depth, pose, aperture=None):
         """Tracks that the camera motion since their oldest kept position (up to ``baseline``
-        frames back, with that frame's depth) does not explain."""
+        frames back, with that frame's depth) does not explain (``aperture``: their error forms,
+        :func:`aperture_weights`)."""
         o, K = self.opt, self.K
         out = np.zeros(len(uv), bool)
         if not len(uv) or not self._past:
@@ -448,7 +508,7 @@ class MotionTracker:
             Y = X @ T[:3, :3].T + T[:3, 3]
             u, v, front = project(Y, K)
             good = ok & front
-            e2 = (u - uv[sel, 0]) ** 2 + (v - uv[sel, 1]) ** 2
+            e2 = _error2(u - uv[sel, 0], v - uv[sel, 1], None if aperture is None else aperture[sel])
             tol = _depth_tolerance(o.baseline_px, K, o.baseline_drift_m * (k + 1), Y[:, 2])
             out[sel[good & (e2 > tol**2)]] = True
         return out

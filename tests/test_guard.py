@@ -10,7 +10,7 @@ import pytest
 
 from semslam.config import GuardOptions, RunConfig
 from semslam.guard import COUNTERS, MaskGuard, depth_segments
-from semslam.motion import MotionOptions, MotionTracker, kabsch, lift, project
+from semslam.motion import MotionOptions, MotionTracker, aperture_weights, kabsch, lift, project
 from semslam.types import Frame, Intrinsics
 
 W, H = 320, 240
@@ -167,6 +167,74 @@ def test_the_baseline_test_allows_for_the_chained_motions_drift_at_their_depth()
         assert flagged[mover].all() and not flagged[far].any()
         # without the allowance the 4 mm flag the near static surface (1.7 px against 1.5)
         assert flagged[near].all() if drift == 0 else not flagged[near].any()
+
+
+def _stripes(angle_deg: float, period: float = 6.0) -> np.ndarray:
+    """A grey image of straight stripes running at ``angle_deg`` from the image's x axis."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    a = np.deg2rad(angle_deg)
+    across = -u * np.sin(a) + v * np.cos(a)  # the coordinate across the stripes
+    return np.clip(128 + 90 * np.sin(2 * np.pi * across / period), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("angle", [90.0, 0.0, 30.0])
+def test_the_aperture_form_measures_a_stripes_error_across_it_only(angle):
+    grey = _stripes(angle)
+    uv = np.array([[100.0, 80.0], [200.0, 160.0]], np.float32)
+    ap = aperture_weights(grey, uv, 11)
+    a = np.deg2rad(angle)
+    along, across = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+
+    def err2(d):
+        return ap[:, 0] * d[0] ** 2 + 2 * ap[:, 1] * d[0] * d[1] + ap[:, 2] * d[1] ** 2
+
+    assert np.allclose(err2(3 * across), 9.0, atol=0.05)  # across the stripes: the plain distance
+    assert (err2(3 * along) < 0.05).all()  # along them: the window cannot tell
+    # a textured window (two gradient directions) keeps most of the distance in every direction
+    tex = cv2.cvtColor(WALL_TEX[:H, :W], cv2.COLOR_RGB2GRAY)
+    ap = aperture_weights(tex, uv, 11)
+    for d in (3 * along, 3 * across):
+        e = ap[:, 0] * d[0] ** 2 + 2 * ap[:, 1] * d[0] * d[1] + ap[:, 2] * d[1] ** 2
+        assert (e > 0.25 * 9).all() and (e <= 9.0 + 1e-3).all()
+    # no texture at all: the plain distance
+    flat = aperture_weights(np.full((H, W), 90, np.uint8), uv, 11)
+    assert np.allclose(flat, [1.0, 0.0, 1.0])
+
+
+def test_the_aperture_form_changes_only_the_verdicts_shown_never_the_motion():
+    """The motion, the tracks' ages and their history are the same with the aperture form and
+    without; a verdict it changes goes from off the camera motion (-1) to unknown (0)."""
+    frames = sequence(12)
+    runs = []
+    for aperture in (True, False):
+        tr = MotionTracker(MotionOptions(aperture=aperture))
+        runs.append([tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose) for f in frames])
+    for a, b in zip(*runs):
+        assert np.array_equal(a.pose, b.pose) and np.array_equal(a.static_age, b.static_age) and np.array_equal(a.moved_recently, b.moved_recently)
+        assert np.all((a.state == b.state) | ((b.state == -1) & (a.state == 0)))
+
+
+def test_a_track_that_slid_along_its_stripe_is_not_taken_off_the_camera_motion():
+    """A static camera and a wall of horizontal stripes: LK cannot pin a track's position along a
+    stripe, so a track 3 px along its stripe from where the motion puts it is on the camera motion
+    (off it without the aperture form); 3 px across the stripes it is off either way."""
+    grey = _stripes(0.0)
+    depth = np.full((H, W), WALL_Z, np.float32)
+    uv0 = np.array([[60.0, 60.0], [160.0, 120.0], [260.0, 180.0]], np.float32)
+    slid, crossed = uv0 + [3.0, 0.0], uv0 + [0.0, 3.0]
+    for aperture in (True, False):
+        tr = MotionTracker(MotionOptions(aperture=aperture))
+        tr.K = K
+        tr._past = [(depth, np.eye(4))] * 3
+        hist = np.full((3, 5, 2), np.nan, np.float32)
+        hist[:, 2] = uv0
+        for uv, off in ((slid, not aperture), (crossed, True)):
+            ap = aperture_weights(grey, uv, tr.opt.win_size) if aperture else None
+            assert (tr._baseline_outliers(uv, hist, depth, np.eye(4), ap) == off).all()
+            X0 = lift(uv0, depth, K, 0.1, 8.0)[0]
+            ok = np.ones(3, bool)
+            on = tr._inliers_batch(np.eye(4)[None], X0, X0, ok, ok, uv, 0.0, ap)[0]
+            assert (on != off).all()  # the frame-to-frame verdict the same way
 
 
 # -- the guard ----------------------------------------------------------------------------------
