@@ -155,7 +155,7 @@ class GuardOptions(_Model):
     baseline: int = Field(5, ge=1)  # ... and on the motion over up to this many frames (a slow mover's drift adds up faster than the camera's error) ...
     baseline_px: float = Field(1.5, gt=0)  # ... within this reprojection error (processing px) ...
     baseline_drift_m: float = Field(0.0, ge=0)  # ... plus the shift this much drift of the chained motion per frame gives a point at its depth (0: off, as measured)
-    aperture: bool = True  # both tests call a track off the camera motion only by its error along what its LK window pins down (along a stripe or blurred edge, the aperture problem, in the ratio of the window's gradients); off along a stripe alone it is unknown; the motion's fit is the same either way
+    aperture: bool = False  # both tests call a track off the camera motion only by its error along what its LK window pins down (along a stripe or blurred edge, the aperture problem, in the ratio of the window's gradients); off along a stripe alone it is unknown; the motion is the same either way (off, as measured: fewer false alarms on static clutter, slow and camouflaged movers lost)
     min_inliers: int = Field(12, ge=4)  # fewer supporting tracks: the motion is unknown, the mask goes unchecked by tracks
     step_abs_m: float = Field(0.03, ge=0)  # segments break at depth steps above abs + rel * depth
     step_rel: float = Field(0.03, ge=0)

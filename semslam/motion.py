@@ -53,7 +53,7 @@ class MotionOptions:
     depth_min: float = 0.1
     depth_max: float = 8.0
     history_cap: int = 10  # a track's static history counts for at most this many frames in the vote
-    aperture: bool = True  # a track is shown off the camera motion only by its error along what its LK window pins down (a stripe or a blurred edge weighs the error along it by the window's weaker gradient); off along a stripe alone, its verdict is unknown (0); the motion and the tracks' history are the same either way
+    aperture: bool = False  # a track is shown off the camera motion only by its error along what its LK window pins down (a stripe or a blurred edge weighs the error along it by the window's weaker gradient); off along a stripe alone, its verdict is unknown (0); the motion and the tracks' history are the same either way
     seed: int = 0
 
 
