@@ -13,9 +13,10 @@ detector set's ATE is worse than ``1.1 × none + 1 mm``, and ``orbslam3`` where 
 ``1.5 × oracle``.
 
 **Tuning and evaluation sets** (:data:`SETS`): the tuning set is the tuning kinds on the tuning
-backgrounds with seeds below 100; the evaluation set is every kind — the evaluation-only kinds
-among them — on the evaluation-only backgrounds with seeds from 1000 on. The evaluation-only
-kinds, backgrounds and seeds are never used for tuning.
+backgrounds with seeds below 100 (and, when named with ``--kinds``, the tuning-only
+:data:`TUNING_EXTRA_KINDS` with seeds 100-199); the evaluation set is every other kind — the
+evaluation-only kinds among them — on the evaluation-only backgrounds with seeds from 1000 on.
+The evaluation-only kinds, backgrounds and seeds are never used for tuning.
 
 Examples::
 
@@ -27,6 +28,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import logging
@@ -47,6 +49,9 @@ DATA = Path(os.environ.get("SEMSLAM_SHARED_DATA", REPO.parent / "shared" / "data
 TUNING_KINDS = ("person_walk", "dog", "box_slide", "panel_slide", "carried_box", "person_across")
 #: kinds kept for evaluation only: never used for tuning
 EVALUATION_KINDS = ("door_swing", "person_towards", "person_pause", "close_large", "camouflage")
+#: tuning kinds run only when named (``--kinds``), with seeds of their own: the tuning set's
+#: default sequences (and their figures) stay as they were
+TUNING_EXTRA_KINDS = ("box_pause",)
 #: seeds: tuning below 100, evaluation from 1000 on (never used for tuning)
 TUNING_SEEDS = range(0, 100)
 EVALUATION_SEEDS = range(1000, 1000_000)
@@ -59,12 +64,14 @@ class BenchSet:
     backgrounds: tuple[str, ...]  # "synthetic" (a seeded room) or a static TUM-layout folder under the data folder
     seed: int  # the first seed; each (kind, background) pair of the set has its own from there
     seeds: range
+    extra_kinds: tuple[str, ...] = ()  # kinds run only when named, each (kind, background) pair seeded from extra_seeds
+    extra_seeds: range = range(0)
 
 
 #: the sets: what tuning may see, what is kept for evaluation only, and real recordings of real
 #: movers (evaluation only; no ground-truth masks, so no oracle row and no mask F1)
 SETS = {
-    "tuning": BenchSet("tuning", TUNING_KINDS, ("synthetic", "7scenes_000-099"), 1, TUNING_SEEDS),
+    "tuning": BenchSet("tuning", TUNING_KINDS, ("synthetic", "7scenes_000-099"), 1, TUNING_SEEDS, TUNING_EXTRA_KINDS, range(100, 200)),
     "evaluation": BenchSet("evaluation", TUNING_KINDS + EVALUATION_KINDS, ("synthetic", "7scenes_100-199", "7scenes_400-499"), 1000, EVALUATION_SEEDS),
     "real": BenchSet("real", ("real_people",), ("bonn_crowd_830-909",), 0, range(0, 1)),
 }
@@ -99,10 +106,14 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
     for kind in kinds:
         for bg in bset.backgrounds:
             base, stride = split_stride(bg)
-            block = len(full.kinds) * len(full.backgrounds)
-            seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
-            if seed not in bset.seeds:
-                raise SystemExit(f"seed {seed} is outside the {bset.name} seeds ({bset.seeds.start}-{bset.seeds.stop - 1}): --draw {draw} is too large")
+            if kind in full.kinds:
+                block, seeds = len(full.kinds) * len(full.backgrounds), bset.seeds
+                seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
+            else:  # a kind run only when named: seeds of its own
+                block, seeds = len(full.extra_kinds) * len(full.backgrounds), full.extra_seeds
+                seed = seeds.start + draw * block + full.extra_kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
+            if seed not in seeds:
+                raise SystemExit(f"seed {seed} is outside the {bset.name} seeds ({seeds.start}-{seeds.stop - 1}): --draw {draw} is too large")
             opts: dict = {"movers": [kind], "seed": seed, "frames": frames}
             if bg == "synthetic":
                 opts.update(width=size[0], height=size[1])
@@ -279,11 +290,11 @@ def main(argv: list[str] | None = None) -> int:
             keep = parse_names(a.backgrounds, "--backgrounds")
             # NAME@N: a set's real background NAME at every N-th frame (a faster camera)
             strided = tuple(b for b in keep if "@" in b and split_stride(b)[0] in bset.backgrounds)
-            bset = BenchSet(bset.name, bset.kinds, tuple(b for b in bset.backgrounds if b in keep) + strided, bset.seed, bset.seeds)
-        kinds = [k for k in (wanted or bset.kinds) if k in bset.kinds]
-        skipped = [k for k in wanted or [] if k not in bset.kinds]
+            bset = dataclasses.replace(bset, backgrounds=tuple(b for b in bset.backgrounds if b in keep) + strided)
+        kinds = [k for k in (wanted or bset.kinds) if k in bset.kinds or k in bset.extra_kinds]
+        skipped = [k for k in wanted or [] if k not in kinds]
         if skipped:
-            print(f"# {name}: {', '.join(skipped)} not in this set (evaluation only)", file=sys.stderr)
+            print(f"# {name}: {', '.join(skipped)} not in this set (evaluation only, or tuning only)", file=sys.stderr)
         rows, flagged, cells = run_set(bset, kinds, det_sets, odometry, a)
         drawn = f", draw {a.draw}" if a.draw else ""
         print(f"## {name} set{drawn}: {', '.join(bset.backgrounds)}; {a.frames} frames; ATE RMSE (m) median of {a.repeat} run(s)\n")

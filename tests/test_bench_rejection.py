@@ -26,8 +26,9 @@ def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
     from semslam.sim.catalogue import KINDS
 
     tune, ev = b.SETS["tuning"], b.SETS["evaluation"]
-    assert set(b.TUNING_KINDS) | set(b.EVALUATION_KINDS) == set(KINDS)
-    assert not set(tune.kinds) & set(b.EVALUATION_KINDS)
+    assert set(b.TUNING_KINDS) | set(b.EVALUATION_KINDS) | set(b.TUNING_EXTRA_KINDS) == set(KINDS)
+    assert not (set(tune.kinds) | set(tune.extra_kinds)) & set(b.EVALUATION_KINDS) and not set(tune.extra_kinds) & set(ev.kinds)
+    assert not set(tune.extra_seeds) & (set(tune.seeds) | set(ev.seeds))
     assert not (set(tune.backgrounds) - {"synthetic"}) & set(ev.backgrounds)
     assert not set(tune.seeds) & set(ev.seeds)
     seqs = b.sequences(ev, list(ev.kinds), DATA, 8, (64, 48))
@@ -37,6 +38,11 @@ def test_the_split_keeps_evaluation_kinds_backgrounds_and_seeds_out_of_tuning():
     assert all(o["seed"] in tune.seeds and o["seed"] not in firsts for _, _, o in drawn) and len({o["seed"] for _, _, o in drawn}) == len(drawn)
     with pytest.raises(SystemExit, match="--draw 8 is too large"):
         b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48), draw=8)
+    # a tuning kind run only when named: seeds of its own, the others' as they were
+    extra = [b.sequences(tune, list(tune.extra_kinds), DATA, 8, (64, 48), draw=d) for d in range(8)]
+    seeds = [o["seed"] for seqs in extra for _, _, o in seqs]
+    assert len(set(seeds)) == len(seeds) and all(s in tune.extra_seeds for s in seeds)
+    assert [o["seed"] for _, _, o in b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48))] == list(range(1, 13))
     # NAME@N: the background at every N-th frame, with NAME's seeds
     fast = b.sequences(b.BenchSet("tuning", tune.kinds, ("7scenes_000-099@2",), tune.seed, tune.seeds), list(tune.kinds), DATA, 8, (64, 48))
     plain = [o for _, label, o in b.sequences(tune, list(tune.kinds), DATA, 8, (64, 48)) if label.startswith("7scenes_000-099/")]

@@ -369,8 +369,9 @@ def test_unknown_kind_is_a_config_error():
         SyntheticSequence(small(movers=["person_walk", "unicorn"]))
 
 
-def test_a_pausing_person_holds_still_during_the_pause():
-    s = SyntheticSequence(small(movers=["person_pause"], frames=60, seed=1000))
+@pytest.mark.parametrize("kind", ["person_pause", "box_pause"])
+def test_a_pausing_mover_holds_still_during_the_pause(kind):
+    s = SyntheticSequence(small(movers=[kind], frames=60, seed=1000))
     (m,) = s.movers
     assert isinstance(m.path, PausingPath) and m.path.hold >= 1.0
     T = float(s.timestamps[-1])

@@ -14,6 +14,7 @@ kind                      what moves
 ``dog``                   a dog on a random path, as in the default scenes
 ``box_slide``             a rigid box (on the floor or on a trolley), sliding sideways across the view
 ``panel_slide``           a flat panel (board, sign, screen; sometimes framed) sliding sideways
+``box_pause``             a rigid box sliding slowly to and fro, holding still for 1 to 2.5 s at each end
 ``door_swing``            a door swinging about its vertical hinge, open and shut, resting in between
 ``carried_box``           a box at hand height, carried by a walking person or moving alone on a path
 ``person_across``         a person walking straight across the whole view
@@ -340,6 +341,27 @@ def box_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
     return Unit([m], _slider(ctx, rng, m, lambda: _dist(ctx, rng), (0.8, 2.0), (0.3, 1.0)))
 
 
+def box_pause(ctx: SceneContext, rng: np.random.Generator) -> Unit:
+    """A box (on the floor or a trolley) sliding slowly to and fro across the view, holding still
+    at each end: a slow mover that stops, of another kind than ``person_pause``."""
+    sx, sy, sz = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.9), rng.uniform(0.3, 1.2)
+    m = _rigid(box_parts(ctx, rng, sx, sy, sz))
+    if rng.random() < 0.35:
+        m.lift = rng.uniform(0.1, 0.6)
+    m.yaw = ctx.yaw0 + rng.uniform(-np.pi, np.pi)
+
+    def propose(attempt: int) -> None:
+        shrink = 1.0 - 0.5 * attempt / 80
+        pts = _line(ctx, rng, _dist(ctx, rng), rng.uniform(0.5, 1.2) * shrink, rng.uniform(-0.4, 0.4))
+        if rng.random() < 0.5:
+            pts = pts[::-1].copy()
+        path = PausingPath(pts, rng.uniform(0.2, 0.6), rng.uniform(1.0, 2.5))
+        path.start = path.leg - rng.uniform(0.2, 0.8)  # the first hold begins a moment after the start
+        m.path = path
+
+    return Unit([m], propose)
+
+
 def panel_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
     w, h, th = rng.uniform(0.5, 1.4), rng.uniform(0.4, 1.8), rng.uniform(0.02, 0.05)
     m = _rigid(panel_parts(ctx, rng, w, h, th))
@@ -508,6 +530,7 @@ KINDS: dict[str, MoverKind] = {
         MoverKind("dog", "a dog on a random path, as in the default scenes", lambda c, r: _walker(c, r, "dog")),
         MoverKind("box_slide", "a rigid box, on the floor or a trolley, sliding sideways across the view", box_slide),
         MoverKind("panel_slide", "a flat panel (sometimes framed) sliding sideways", panel_slide),
+        MoverKind("box_pause", "a rigid box sliding slowly to and fro, holding still for 1 to 2.5 s at each end", box_pause),
         MoverKind("door_swing", "a door swinging about its hinge, open and shut, resting in between", door_swing),
         MoverKind("carried_box", "a box at hand height, carried by a walking person or alone on a path", carried_box),
         MoverKind("person_across", "a person walking straight across the whole view", person_across),
