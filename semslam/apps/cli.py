@@ -177,7 +177,9 @@ def synth(
             md = tuple(float(x) for x in mover_distance.split(",")) if mover_distance else None
         except ValueError:
             raise SemslamError(f"--mover-distance {mover_distance!r}: expected MIN,MAX in metres") from None
-        options = dict(seed=seed, frames=frames, width=width, height=height, people=people, loop=loop, background=str(background) if background else None, background_stride=background_stride, mover_distance=md)
+        options = dict(
+            seed=seed, frames=frames, width=width, height=height, people=people, loop=loop, background=str(background) if background else None, background_stride=background_stride, mover_distance=md
+        )
         opts = validate_options(SyntheticOptions, options, "synth")
         seq = SyntheticSequence(opts)
         if fmt not in ("tum", "ros1", "ros2"):
