@@ -342,8 +342,9 @@ def box_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
 
 
 def box_pause(ctx: SceneContext, rng: np.random.Generator) -> Unit:
-    """A box (on the floor or a trolley) sliding slowly to and fro across the view, holding still
-    at each end: a slow mover that stops, of another kind than ``person_pause``."""
+    """A box (on the floor or a trolley) sliding to and fro across the view at 0.4 to 0.9 m/s,
+    easing into a hold at each end: a mover that slows down and stops, of another kind than
+    ``person_pause``."""
     sx, sy, sz = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.9), rng.uniform(0.3, 1.2)
     m = _rigid(box_parts(ctx, rng, sx, sy, sz))
     if rng.random() < 0.35:
@@ -355,7 +356,7 @@ def box_pause(ctx: SceneContext, rng: np.random.Generator) -> Unit:
         pts = _line(ctx, rng, _dist(ctx, rng), rng.uniform(0.5, 1.2) * shrink, rng.uniform(-0.4, 0.4))
         if rng.random() < 0.5:
             pts = pts[::-1].copy()
-        path = PausingPath(pts, rng.uniform(0.2, 0.6), rng.uniform(1.0, 2.5))
+        path = PausingPath(pts, rng.uniform(0.4, 0.9), rng.uniform(1.0, 2.5))
         path.start = path.leg - rng.uniform(0.2, 0.8)  # the first hold begins a moment after the start
         m.path = path
 
