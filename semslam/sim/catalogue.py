@@ -14,7 +14,7 @@ kind                      what moves
 ``dog``                   a dog on a random path, as in the default scenes
 ``box_slide``             a rigid box (on the floor or on a trolley), sliding sideways across the view
 ``panel_slide``           a flat panel (board, sign, screen; sometimes framed) sliding sideways
-``box_pause``             a rigid box sliding slowly to and fro, holding still for 1 to 2.5 s at each end
+``box_pause``             a rigid box sliding to and fro (0.4 to 0.9 m/s), easing into a hold of 1 to 2.5 s at each end
 ``door_swing``            a door swinging about its vertical hinge, open and shut, resting in between
 ``carried_box``           a box at hand height, carried by a walking person or moving alone on a path
 ``person_across``         a person walking straight across the whole view
@@ -531,7 +531,7 @@ KINDS: dict[str, MoverKind] = {
         MoverKind("dog", "a dog on a random path, as in the default scenes", lambda c, r: _walker(c, r, "dog")),
         MoverKind("box_slide", "a rigid box, on the floor or a trolley, sliding sideways across the view", box_slide),
         MoverKind("panel_slide", "a flat panel (sometimes framed) sliding sideways", panel_slide),
-        MoverKind("box_pause", "a rigid box sliding slowly to and fro, holding still for 1 to 2.5 s at each end", box_pause),
+        MoverKind("box_pause", "a rigid box sliding to and fro, easing into a hold of 1 to 2.5 s at each end", box_pause),
         MoverKind("door_swing", "a door swinging about its hinge, open and shut, resting in between", door_swing),
         MoverKind("carried_box", "a box at hand height, carried by a walking person or alone on a path", carried_box),
         MoverKind("person_across", "a person walking straight across the whole view", person_across),
