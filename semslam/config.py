@@ -179,6 +179,8 @@ class GuardOptions(_Model):
     hold_min_frames: int = Field(3, ge=1)  # only what showed motion evidence in this many frames is carried ...
     memory_overlap: float = Field(0.1, ge=0, le=1)  # ... and a carried piece this much under the current evidence is not (the mover is still seen)
     memory_out: bool = True  # the memory's carried pixels beside static evidence join the mask (false: they are only carried on); this and memory_depth: runs without a segmenter only
+    memory_pieces: bool = True  # without a segmenter: carried pieces whose own tracks moved lately (and do not say background) stay on a segment that static evidence beside them keeps from being held whole (a mover stopped on the floor or beside a door frame) ...
+    memory_pieces_seen: int = Field(5, ge=1)  # ... once they showed motion evidence in this many frames
     memory_depth: float = Field(0.05, ge=0)  # ... except where the depth seen now is at most this fraction beyond the carried depth (the mover is still there; farther: it left; 0: all goes)
     uncovered_gap_m: float = Field(
         0.08, ge=0

@@ -400,6 +400,25 @@ class MaskGuard:
         partial[0] = False
         remembered = C & (hold < o.release_frames) & (seen >= o.hold_min_frames) & partial[labels]
         keep_px |= remembered
+        # a mover that stopped where its segment joins static surfaces (a box on the floor): its
+        # carried pieces stay while their own tracks moved lately (off the camera motion in the last
+        # 30 frames) and do not say background (on the camera motion and never off it lately); the
+        # static evidence beside them on the segment does not release them
+        stopped_out = None  # the carried pieces of a mover that stopped (memory_pieces), shown beyond the proposal
+        if o.memory_pieces and not segmented and len(tl) and C.any():
+            stopped = C & (hold < o.release_frames) & (seen >= o.memory_pieces_seen) & ~keep_px & ~(dyn[labels] & (labels > 0))
+            if left is not None:
+                stopped &= ~left
+            if stopped.any():
+                n_c, lab_c = cv2.connectedComponents(stopped.astype(np.uint8), connectivity=8)
+                pc = lab_c[vi, ui]
+                recent_c = motion.moved_recently < 30
+                bg = np.bincount(pc[(st == 1) & ~recent_c], minlength=n_c)
+                mv = np.bincount(pc[recent_c], minlength=n_c)
+                stays = (mv >= o.min_moving_tracks) & ~((bg >= o.static_tracks) & (bg >= o.static_share * np.maximum(bg + mv, 1)))
+                stays[0] = False
+                stopped_out = stays[lab_c]
+                keep_px |= stopped_out
         local[0] = False
         keep_px |= S & local[labels]
         dyn_px = dyn[labels] & (labels > 0)
@@ -495,6 +514,8 @@ class MaskGuard:
             if left is not None:
                 shown &= ~left
             added = dyn_px | shown
+        if stopped_out is not None:
+            added = added | (stopped_out & keep_px & ~P)
         mask = (proposal & kept_region) | resize_nearest(added, full[::-1])  # one upsampling: nearest-neighbour upsampling commutes with the union
         # memory for the next frame: a pixel counts as seen moving (and restarts its hold count)
         # where the proposal or a moving track's surroundings claimed it, not where a fill only

@@ -313,11 +313,14 @@ def test_a_paused_mover_stays_masked_and_is_released_later():
     # with the tracks' allowance for the motion's error the paused panel's own rim tracks pass
     # for static; the carried mask's rim falls just outside the panel, so they end the hold at
     # once unless static evidence must lie beside_px beyond the carried mask
+    # (without memory_pieces, which keeps carried pieces whose own tracks moved lately)
     allow = {"inlier_drift_m": 0.002, "baseline_drift_m": 0.002}
-    rim = _run_guard(frames, props, release_frames=12, **allow)
+    rim = _run_guard(frames, props, release_frames=12, memory_pieces=False, **allow)
     assert min(f1(rim[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) < 0.5
-    beside = _run_guard(frames, props, release_frames=12, beside_px=1, **allow)
+    beside = _run_guard(frames, props, release_frames=12, beside_px=1, memory_pieces=False, **allow)
     assert min(f1(beside[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) > 0.85
+    pieces = _run_guard(frames, props, release_frames=12, **allow)
+    assert min(f1(pieces[i].mask, frames[i].gt_dynamic) for i in range(9, 19)) > 0.85
     # without memory the pause is lost once the tracks' 5-frame baseline no longer spans the motion
     plain = _run_guard(frames, props, memory=False)
     assert max(f1(plain[i].mask, frames[i].gt_dynamic) for i in range(15, 20)) < 0.05
@@ -399,14 +402,34 @@ def test_a_piece_is_released_only_on_tracks_that_settled():
     # claim on a panel that never moved goes at once either way
     frames = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, pause_from=8))]
     props = [f.gt_dynamic.copy() for f in frames]
-    quick = _run_guard(frames, props, release_quiet=0)
-    settled = _run_guard(frames, props, release_quiet=10)
+    # (the release itself, without memory_pieces, which would keep the carried panel either way)
+    quick = _run_guard(frames, props, release_quiet=0, memory_pieces=False)
+    settled = _run_guard(frames, props, release_quiet=10, memory_pieces=False)
     assert min(f1(settled[i].mask, frames[i].gt_dynamic) for i in range(14, 21)) > 0.9
     assert max(f1(quick[i].mask, frames[i].gt_dynamic) for i in range(14, 21)) < 0.1
     assert sum(d.counts["released"] for d in quick[14:21]) >= 7 and sum(d.counts["released"] for d in settled[:21]) == 0
     assert not settled[-1].mask.any()  # ... and released once its tracks kept still for release_quiet frames
     still = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(12, panel_step=0.0))]
-    for d in _run_guard(still, [f.gt_dynamic.copy() for f in still], release_quiet=10)[2:]:
+    for d in _run_guard(still, [f.gt_dynamic.copy() for f in still], release_quiet=10, memory_pieces=False)[2:]:
+        assert not d.mask.any()
+
+
+def test_a_mover_that_stops_beside_static_evidence_on_its_segment_stays_masked():
+    """The panel slides along a static ledge at its own depth for 8 frames, claimed whole, then
+    stands and nothing claims it. Its segment holds the ledge's static tracks, so it is never held
+    whole: without ``memory_pieces`` (on by default) the mask goes a few frames after it stops, with
+    it the carried panel stays (its own tracks moved lately). A claim on a panel that never moved is
+    not kept."""
+    frames = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, pause_from=8))]
+    props = [f.gt_dynamic.copy() if i < 8 else np.zeros((H, W), bool) for i, f in enumerate(frames)]
+    off = _run_guard(frames, props, memory_pieces=False)
+    on = _run_guard(frames, props)
+    after = range(15, len(frames))
+    assert max(f1(off[i].mask, frames[i].gt_dynamic) for i in after) < 0.05
+    assert min(f1(on[i].mask, frames[i].gt_dynamic) for i in after) > 0.7
+    still = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, panel_step=0.0))]
+    claims = [f.gt_dynamic.copy() if i < 8 else np.zeros((H, W), bool) for i, f in enumerate(still)]
+    for d in _run_guard(still, claims)[8:]:
         assert not d.mask.any()
 
 
