@@ -92,7 +92,7 @@ from semslam.geometry import resize_nearest
 from semslam.motion import CameraMotion, MotionOptions, MotionTracker, lift, project, seen_through
 
 #: per-frame counters the pipeline sums into metrics.json's "guard" entry
-COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released", "specks", "uncovered")
+COUNTERS = ("filled", "released", "held", "floor_released", "support_released", "revised", "dense_released", "specks", "uncovered", "stopped")
 QUIET_NEVER = 1000  # the quiet count of a masked pixel that never showed motion evidence
 SPECK_AREA = 640 * 480  # the image area guard.min_piece_px and min_piece_px_segmented are given for (scaled to the input's)
 
@@ -419,6 +419,7 @@ class MaskGuard:
                 stays[0] = False
                 stopped_out = stays[lab_c]
                 keep_px |= stopped_out
+                counts["stopped"] = int(stays.sum())
         local[0] = False
         keep_px |= S & local[labels]
         dyn_px = dyn[labels] & (labels > 0)

@@ -427,6 +427,7 @@ def test_a_mover_that_stops_beside_static_evidence_on_its_segment_stays_masked()
     after = range(15, len(frames))
     assert max(f1(off[i].mask, frames[i].gt_dynamic) for i in after) < 0.05
     assert min(f1(on[i].mask, frames[i].gt_dynamic) for i in after) > 0.7
+    assert all(on[i].counts["stopped"] >= 1 for i in after) and not any(d.counts["stopped"] for d in off)
     still = [on_a_ledge(f, i * 0.01) for i, f in enumerate(sequence(24, panel_step=0.0))]
     claims = [f.gt_dynamic.copy() if i < 8 else np.zeros((H, W), bool) for i, f in enumerate(still)]
     for d in _run_guard(still, claims)[8:]:
