@@ -176,6 +176,13 @@ def _at_depth(small: np.ndarray, small_depth: np.ndarray, depth: np.ndarray, abs
     return np.broadcast_to(rows, near.shape)[near], np.broadcast_to(cols, near.shape)[near]
 
 
+def _background_shows(n_bg: np.ndarray, n_mv: np.ndarray, o) -> np.ndarray:
+    """Per label, whether background shows through what the memory carries there: at least
+    ``static_tracks`` of its tracks follow the camera motion and never left it lately (``n_bg``),
+    ``static_share`` of those and the tracks that moved lately (``n_mv``)."""
+    return (n_bg >= o.static_tracks) & (n_bg >= o.static_share * np.maximum(n_bg + n_mv, 1))
+
+
 def _pixels(uv: np.ndarray, f: float, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """Column and row, on the guard's ``w x h`` grid, of track positions ``uv`` (motion px; ``f``: guard px per motion px)."""
     u = np.clip(np.rint((uv[:, 0] + 0.5) * f - 0.5).astype(int), 0, w - 1)
@@ -370,8 +377,8 @@ class MaskGuard:
             n_mv = np.bincount(tl[inC & recent], minlength=nl)
         else:
             n_bg = n_mv = np.zeros(nl, int)
-        uncovered = (n_bg >= o.static_tracks) & (n_bg >= o.static_share * np.maximum(n_bg + n_mv, 1))
-        held = ~structure & ~active & ~local & (n_free_c < o.static_tracks) & carried & ~uncovered
+        shows_bg = _background_shows(n_bg, n_mv, o)
+        held = ~structure & ~active & ~local & (n_free_c < o.static_tracks) & carried & ~shows_bg
         dyn = active | held
         dyn[0] = False
         counts = {k: 0 for k in COUNTERS}
@@ -412,10 +419,9 @@ class MaskGuard:
             if stopped.any():
                 n_c, lab_c = cv2.connectedComponents(stopped.astype(np.uint8), connectivity=8)
                 pc = lab_c[vi, ui]
-                recent_c = motion.moved_recently < 30
-                bg = np.bincount(pc[(st == 1) & ~recent_c], minlength=n_c)
-                mv = np.bincount(pc[recent_c], minlength=n_c)
-                stays = (mv >= o.min_moving_tracks) & ~((bg >= o.static_tracks) & (bg >= o.static_share * np.maximum(bg + mv, 1)))
+                bg = np.bincount(pc[(st == 1) & ~recent], minlength=n_c)
+                mv = np.bincount(pc[recent], minlength=n_c)
+                stays = (mv >= o.min_moving_tracks) & ~_background_shows(bg, mv, o)
                 stays[0] = False
                 stopped_out = stays[lab_c]
                 keep_px |= stopped_out
@@ -483,11 +489,11 @@ class MaskGuard:
         # uncovered: a masked pixel where the last frame's mask, carried here with the mask-blind
         # motion (the memory's warp), lay on a surface far nearer than what is seen now is the
         # background a mover just left uncovered: static, whatever the claims around it say
-        uncovered = None
+        bare = None  # the pixels found uncovered
         if o.uncovered_gap_m > 0 and pred is not None and motion.ok and not segmented:
             found = (dyn_px | keep_px) & valid & (pred > 0) & (depth > pred + (o.uncovered_gap_m + o.uncovered_gap_rel * pred))
             if found.any():
-                uncovered = found
+                bare = found
                 counts["uncovered"] = int(found.sum())
                 dyn_px &= ~found
                 keep_px &= ~found
@@ -507,8 +513,8 @@ class MaskGuard:
         final_small = dyn_px | keep_px
         full = proposal.shape
         kept_region = resize_nearest(cv2.dilate(final_small.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool), full[::-1])
-        if uncovered is not None:  # the proposal's own pixels there go too, those at the depth found uncovered (not a mover's edge in the same guard pixel)
-            kept_region[_at_depth(uncovered, depth, frame.depth, o.step_abs_m, o.step_rel)] = False
+        if bare is not None:  # the proposal's own pixels there go too, those at the depth found uncovered (not a mover's edge in the same guard pixel)
+            kept_region[_at_depth(bare, depth, frame.depth, o.step_abs_m, o.step_rel)] = False
         added = dyn_px  # what is masked at full size beyond the proposal: whole dynamic segments ...
         if o.memory_out and not segmented:
             shown = remembered & keep_px & ~P  # ... and the memory's pixels beside the proposal, still there
