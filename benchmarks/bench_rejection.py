@@ -106,12 +106,9 @@ def sequences(bset: BenchSet, kinds: list[str], data: Path, frames: int, size: t
     for kind in kinds:
         for bg in bset.backgrounds:
             base, stride = split_stride(bg)
-            if kind in full.kinds:
-                block, seeds = len(full.kinds) * len(full.backgrounds), bset.seeds
-                seed = bset.seed + draw * block + full.kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
-            else:  # a kind run only when named: seeds of its own
-                block, seeds = len(full.extra_kinds) * len(full.backgrounds), full.extra_seeds
-                seed = seeds.start + draw * block + full.extra_kinds.index(kind) * len(full.backgrounds) + full.backgrounds.index(base)
+            # a kind run only when named has seeds of its own
+            group, seeds, first = (full.kinds, bset.seeds, bset.seed) if kind in full.kinds else (full.extra_kinds, full.extra_seeds, full.extra_seeds.start)
+            seed = first + (draw * len(group) + group.index(kind)) * len(full.backgrounds) + full.backgrounds.index(base)
             if seed not in seeds:
                 raise SystemExit(f"seed {seed} is outside the {bset.name} seeds ({seeds.start}-{seeds.stop - 1}): --draw {draw} is too large")
             opts: dict = {"movers": [kind], "seed": seed, "frames": frames}

@@ -331,12 +331,34 @@ def _slider(ctx: SceneContext, rng: np.random.Generator, m: RigidMover, dist: Ca
     return propose
 
 
-def box_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
+def _box(ctx: SceneContext, rng: np.random.Generator) -> RigidMover:
+    """A box of a random size, on the floor or (about a third of them) lifted, at a random yaw."""
     sx, sy, sz = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.9), rng.uniform(0.3, 1.2)
     m = _rigid(box_parts(ctx, rng, sx, sy, sz))
     if rng.random() < 0.35:  # on a trolley or a hidden conveyor
         m.lift = rng.uniform(0.1, 0.6)
     m.yaw = ctx.yaw0 + rng.uniform(-np.pi, np.pi)
+    return m
+
+
+def _pausing(ctx: SceneContext, rng: np.random.Generator, m, half: tuple[float, float], speed: tuple[float, float], tilt: float = 0.35) -> Callable[[int], None]:
+    """Proposals of a to-and-fro path for ``m`` (``half`` m each way, either direction) that holds
+    still for 1 to 2.5 s at each end, the first hold a moment after the start."""
+
+    def propose(attempt: int) -> None:
+        shrink = 1.0 - 0.5 * attempt / 80
+        pts = _line(ctx, rng, _dist(ctx, rng), rng.uniform(*half) * shrink, rng.uniform(-0.4, 0.4), tilt=tilt)
+        if rng.random() < 0.5:
+            pts = pts[::-1].copy()
+        path = PausingPath(pts, rng.uniform(*speed), rng.uniform(1.0, 2.5))
+        path.start = path.leg - rng.uniform(0.2, 0.8)
+        m.path = path
+
+    return propose
+
+
+def box_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
+    m = _box(ctx, rng)
     m.spin = rng.uniform(-0.3, 0.3) if rng.random() < 0.4 else 0.0
     return Unit([m], _slider(ctx, rng, m, lambda: _dist(ctx, rng), (0.8, 2.0), (0.3, 1.0)))
 
@@ -345,22 +367,8 @@ def box_pause(ctx: SceneContext, rng: np.random.Generator) -> Unit:
     """A box (on the floor or a trolley) sliding to and fro across the view at 0.4 to 0.9 m/s,
     easing into a hold at each end: a mover that slows down and stops, of another kind than
     ``person_pause``."""
-    sx, sy, sz = rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.9), rng.uniform(0.3, 1.2)
-    m = _rigid(box_parts(ctx, rng, sx, sy, sz))
-    if rng.random() < 0.35:
-        m.lift = rng.uniform(0.1, 0.6)
-    m.yaw = ctx.yaw0 + rng.uniform(-np.pi, np.pi)
-
-    def propose(attempt: int) -> None:
-        shrink = 1.0 - 0.5 * attempt / 80
-        pts = _line(ctx, rng, _dist(ctx, rng), rng.uniform(0.5, 1.2) * shrink, rng.uniform(-0.4, 0.4))
-        if rng.random() < 0.5:
-            pts = pts[::-1].copy()
-        path = PausingPath(pts, rng.uniform(0.4, 0.9), rng.uniform(1.0, 2.5))
-        path.start = path.leg - rng.uniform(0.2, 0.8)  # the first hold begins a moment after the start
-        m.path = path
-
-    return Unit([m], propose)
+    m = _box(ctx, rng)
+    return Unit([m], _pausing(ctx, rng, m, (0.5, 1.2), (0.4, 0.9)))
 
 
 def panel_slide(ctx: SceneContext, rng: np.random.Generator) -> Unit:
@@ -446,18 +454,7 @@ def person_towards(ctx: SceneContext, rng: np.random.Generator) -> Unit:
 
 def person_pause(ctx: SceneContext, rng: np.random.Generator) -> Unit:
     p = _person(ctx, rng)
-
-    def propose(attempt: int) -> None:
-        shrink = 1.0 - 0.5 * attempt / 80
-        pts = _line(ctx, rng, _dist(ctx, rng), rng.uniform(0.6, 1.5) * shrink, rng.uniform(-0.4, 0.4), tilt=0.8)
-        if rng.random() < 0.5:
-            pts = pts[::-1].copy()
-        speed, hold = rng.uniform(0.6, 1.2), rng.uniform(1.0, 2.5)
-        path = PausingPath(pts, speed, hold)
-        path.start = path.leg - rng.uniform(0.2, 0.8)  # the first hold begins a moment after the start
-        p.path = path
-
-    return Unit([p], propose)
+    return Unit([p], _pausing(ctx, rng, p, (0.6, 1.5), (0.6, 1.2), tilt=0.8))
 
 
 def close_large(ctx: SceneContext, rng: np.random.Generator) -> Unit:
