@@ -796,6 +796,12 @@ def test_nearest_resize_picks_opencvs_pixels_and_strides_at_powers_of_two():
         # a power-of-two factor both ways is a view of the image's own pixels, any other a resampled copy
         assert np.shares_memory(small, depth) == (size in ((320, 240), (160, 120), (80, 60)))
     assert resize_nearest(depth, (640, 480)) is depth
+    # upsampling: OpenCV's pixels too, in a new writable array whatever the factor
+    small = depth[::4, ::4]
+    for size in ((320, 240), (640, 480), (1280, 960), (480, 360), (640, 240)):
+        up = resize_nearest(small, size)
+        np.testing.assert_array_equal(up, cv2.resize(np.ascontiguousarray(small), size, interpolation=cv2.INTER_NEAREST))
+        assert up.flags.writeable and not np.shares_memory(up, depth)
 
 
 def test_nearest_resize_of_a_boolean_mask_up_and_down():
