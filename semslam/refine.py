@@ -61,7 +61,7 @@ def snap_to_depth(mask: np.ndarray, depth: np.ndarray | None, opt: RefineOptions
     m = mask[y0:y1, x0:x1]
     z = np.asarray(depth[y0:y1, x0:x1], dtype=np.float32)
     valid = np.isfinite(z) & (z > 0)
-    z = np.where(valid, z, 0.0).astype(np.float32)
+    z = np.where(valid, z, np.float32(0))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))  # as the pipeline grows a mask: the band lies inside the mask grown by r
     mu = m.astype(np.uint8)
     inner = cv2.erode(mu, k, borderType=cv2.BORDER_REPLICATE) > 0
@@ -79,7 +79,7 @@ def snap_to_depth(mask: np.ndarray, depth: np.ndarray | None, opt: RefineOptions
     planes = cv2.merge([vin, z * vin, vout, z * vout])  # H x W x 4, as np.dstack stacks them
     hh, hw = (planes.shape[0] + 1) // 2, (planes.shape[1] + 1) // 2
     half = cv2.resize(planes, (hw, hh), interpolation=cv2.INTER_AREA)
-    sums = _box_sum(half, r + w + 1)[by // 2, bx // 2]
+    sums = _box_sum(half, r + w + 1).reshape(-1, 4).take((by >> 1) * hw + (bx >> 1), axis=0)  # [by // 2, bx // 2] as one flat index
     n_in, n_out = sums[:, 0], sums[:, 2]
     z_in = sums[:, 1] / np.maximum(n_in, 1e-6)
     z_out = sums[:, 3] / np.maximum(n_out, 1e-6)
