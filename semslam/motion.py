@@ -82,6 +82,7 @@ class CameraMotion:
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # each track's id, kept while it lives (the guard's look-ahead follows tracks by it)
     new_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # tracks started on this frame (followed from the next one on) ...
     new_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ... and their ids
+    image: np.ndarray | None = field(default=None, repr=False)  # the frame's colour at the processing size (INTER_AREA, read-only): a detector at that size needs no resize of its own
 
     @property
     def tracked(self) -> int:
@@ -282,7 +283,9 @@ class MotionTracker:
                 self.reset(pose)
             self.size = size
             self.K = intrinsics.scaled(*size)
-        grey = cv2.cvtColor(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
+        small = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        small.flags.writeable = False
+        grey = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
         dsmall = _small_depth(depth, size) if depth is not None else None
         if self.pose is None:
             self.pose = np.array(start_pose, float)
@@ -342,6 +345,7 @@ class MotionTracker:
         # top up the tracks for the next frame, away from the live ones
         self._uv, self._age, self._moved, self._hist, self._ids = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist, ids)
         motion.new_uv, motion.new_ids = self._uv[len(uv) :].copy(), self._ids[len(uv) :].copy()
+        motion.image = small
         self._grey, self._depth = grey, dsmall
         return motion
 

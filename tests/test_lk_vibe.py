@@ -3,6 +3,7 @@ motion, the moving-camera detector on a crafted pan sequence, and registration."
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pluggy
 import pytest
@@ -657,6 +658,12 @@ def test_rgbd_takes_its_tracks_and_pose_from_the_mask_blind_motion():
         np.testing.assert_allclose(gm.rigid[1], np.linalg.inv(m.T_prev_cur)[:3, 3], atol=1e-9)
         assert shared._prev_corners is None  # no corners of its own were detected
         assert len(own.last["motion"].p1) != len(gm.p1) or not np.allclose(own.last["motion"].p1, gm.p1)
+        if shared.last["status"] == "depth":  # the mask grown in depth: no homography was fitted for it ...
+            assert gm.ok and gm.H is None and gm.fit is not None
+        H = gm.homography()  # ... until one is asked for: the fit to the tracks on the camera motion
+        want, _ = cv2.findHomography(gm.p0[gm.inlier], gm.p1[gm.inlier], cv2.RANSAC, shared.cfg.motion.ransac_px, maxIters=200, confidence=0.99)
+        np.testing.assert_array_equal(H, want)
+        assert gm.fit is None and gm.residual.shape == (len(gm.p0),) and np.median(gm.residual[gm.inlier]) < 1.0
     assert used >= 20
     assert counts["shared"].scores()["f1"] > 0.5 and counts["own"].scores()["f1"] > 0.5  # the square, found either way
     # the motion unknown for a frame: the detector's own LK + PnP for it
@@ -666,6 +673,25 @@ def test_rgbd_takes_its_tracks_and_pose_from_the_mask_blind_motion():
     shared.detect(img, depth, intr, lost)
     gm = shared.last["motion"]
     assert gm.ok and gm.corners > len(lost.uv) and gm.median_flow < 0.1
+
+
+def test_rgbd_at_the_motions_size_takes_its_resized_frame():
+    """At the mask-blind motion's processing size, lk_vibe_rgbd takes the motion's resized
+    colour frame (the same pixels) instead of resizing the frame again: the masks are the same."""
+    from semslam.motion import MotionOptions, MotionTracker
+
+    frames = _parallax_frames(n=12)
+    tracker = MotionTracker(MotionOptions(scale=0.5))
+    shared, resized = LKViBeRGBDDetector({"process_scale": 0.5}), LKViBeRGBDDetector({"process_scale": 0.5})
+    for i, (img, depth, _, intr) in enumerate(frames):
+        m = tracker.track(i, img, depth, intr, np.eye(4))
+        assert m.image.shape == (img.shape[0] // 2, img.shape[1] // 2, 3) and not m.image.flags.writeable
+        np.testing.assert_array_equal(m.image, cv2.resize(img, m.image.shape[1::-1], interpolation=cv2.INTER_AREA))
+        small = m.image
+        a = shared.detect(img, depth, intr, m)
+        m.image = None  # the detector resizes the frame itself
+        np.testing.assert_array_equal(a, resized.detect(img, depth, intr, m))
+        assert shared.last["img"] is small and resized.last["img"] is not small
 
 
 def _exit_frames(n: int = 14):

@@ -46,7 +46,7 @@ from semslam import DynamicMask, Frame, hookimpl, resize_nearest, validate_optio
 
 from . import kernels
 from .config import KNNConfig, LKViBeConfig, LKViBeRGBDConfig, MOG2Config, PlainViBeConfig
-from .motion import GlobalMotion, MotionEstimator, apply_homography, coverage, gather_index, mask_through, max_corner_displacement, warp_into
+from .motion import GlobalMotion, MotionEstimator, coverage, gather_index, mask_through, max_corner_displacement, warp_into
 from .vibe import ViBe, ViBePlus, ViBeResult
 
 log = logging.getLogger(__name__)
@@ -122,7 +122,10 @@ class LKViBeDetector:
             depth = None  # Algorithm 1: colour alone
         size = _processing_size(rgb.shape[:2], cfg.process_scale)
         sx = size[0] / rgb.shape[1]
-        img = _downscale(rgb, size)
+        shared = getattr(motion, "image", None) if getattr(cfg, "shared_motion", False) else None
+        img = (
+            shared if shared is not None and shared.shape[1::-1] == size and shared.shape[2:] == rgb.shape[2:] else _downscale(rgb, size)
+        )  # the motion's own resize (the same pixels) where it worked at this size
         grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
         dproc = self._depth_small(depth, size) if depth is not None else None  # this frame's depth at the processing size
         if self._size != size or self._prev_grey is None:
@@ -144,15 +147,7 @@ class LKViBeDetector:
             z0 = self._depth_at(self._prev_corners, sx) if self._prev_depth is not None else None
             gm = self.motion.estimate(self._prev_grey, grey, self._prev_corners, z0, K)
         if not gm.ok:
-            log.info("lk_vibe: frame %d: global motion unknown (%d tracks), background model restarted", self.frames, len(gm.p0))
-            self.vibe.initialise(img)
-            self._A = np.eye(3)
-            self._vibe_live = True
-            self._remember(img, grey, depth, dproc)
-            empty = np.zeros(rgb.shape[:2], bool)
-            self.last = {"status": "restarted", "motion": gm, "final": empty, "img": img}
-            self.frames += 1
-            return empty
+            return self._restart(rgb, img, grey, depth, dproc, gm)
         # RGB-D: the depth test against a past frame through the rigid (PnP) motion
         self._chain_history(gm.rigid)
         new = confirmed = left = same = None
@@ -165,6 +160,9 @@ class LKViBeDetector:
         growing = cfg.depth_grow and new is not None
         need_vibe = cfg.run_vibe == "always" or not growing or cfg.grow_vibe_px > 0 or cfg.grow_support > 0
 
+        if need_vibe and self._vibe_live and gm.homography() is None:  # the shared tracks fit no homography for ViBe+
+            return self._restart(rgb, img, grey, depth, dproc, gm)
+
         res = seg = fg = model_img = None
         rebased, compensated, status = "", False, "depth"
         if need_vibe and not self._vibe_live:  # ViBe+ was skipped: its model starts on this frame
@@ -174,7 +172,7 @@ class LKViBeDetector:
             seg = fg = np.zeros(img.shape[:2], bool)
             status = "initialised"
         elif need_vibe:
-            self._A = gm.H @ self._A
+            self._A = gm.homography() @ self._A
             rebased, model_img = self._maybe_rebase(img, size)
 
             # 2. Algorithm 1: use the frame directly when the model grid and the frame agree
@@ -260,6 +258,18 @@ class LKViBeDetector:
         self._remember(img, grey, depth, dproc)
         self.frames += 1
         return out
+
+    def _restart(self, rgb: np.ndarray, img: np.ndarray, grey: np.ndarray, depth: np.ndarray | None, dproc: np.ndarray | None, gm: GlobalMotion) -> np.ndarray:
+        """The global motion is unknown: the background model starts again on this frame, whose mask is empty."""
+        log.info("lk_vibe: frame %d: global motion unknown (%d tracks), background model restarted", self.frames, len(gm.p0))
+        self.vibe.initialise(img)
+        self._A = np.eye(3)
+        self._vibe_live = True
+        self._remember(img, grey, depth, dproc)
+        empty = np.zeros(rgb.shape[:2], bool)
+        self.last = {"status": "restarted", "motion": gm, "final": empty, "img": img}
+        self.frames += 1
+        return empty
 
     def _chain_history(self, rigid: tuple[np.ndarray, np.ndarray] | None) -> None:
         """Keep the last ``veto_gap`` frames with their camera motion to the current frame."""
@@ -506,7 +516,8 @@ class LKViBeDetector:
     def _shared(self, motion: Any, sx: float) -> GlobalMotion | None:
         """The global motion from the pipeline's mask-blind motion (``shared_motion``): its
         tracks at this detector's resolution, its rigid motion, its verdict per track (off the
-        camera motion: moving) and a homography fitted to the tracks on the motion. None when
+        camera motion: moving) and a homography fitted to the tracks on the motion on first use
+        (:meth:`.GlobalMotion.homography`: most of ``lk_vibe_rgbd``'s frames need none). None when
         sharing is off or the motion is unknown for this frame (the detector tracks itself)."""
         if motion is None or not getattr(self.cfg, "shared_motion", False) or not motion.ok or len(motion.uv) < self.cfg.motion.min_tracks:
             return None
@@ -515,13 +526,15 @@ class LKViBeDetector:
         on = motion.state == 1
         if on.sum() < 4:
             return None
-        H, _ = cv2.findHomography(a[on], b[on], cv2.RANSAC, self.cfg.motion.ransac_px, maxIters=200, confidence=0.99)
-        if H is None or not np.all(np.isfinite(H)):
-            return None
+        ransac_px = self.cfg.motion.ransac_px
+
+        def fit() -> np.ndarray | None:
+            H, _ = cv2.findHomography(a[on], b[on], cv2.RANSAC, ransac_px, maxIters=200, confidence=0.99)
+            return H if H is not None and np.all(np.isfinite(H)) else None
+
         T = np.linalg.inv(motion.T_prev_cur)  # previous camera -> current camera
-        residual = np.linalg.norm(apply_homography(H, a) - b, axis=1).astype(np.float32)
         flow = np.linalg.norm(b - a, axis=1)
-        return GlobalMotion(H, a, b, on, motion.state == -1, residual, float(np.median(flow[on])), len(a), (T[:3, :3], T[:3, 3]))
+        return GlobalMotion(None, a, b, on, motion.state == -1, np.zeros(len(a), np.float32), float(np.median(flow[on])), len(a), (T[:3, :3], T[:3, 3]), fit)
 
     def _depth_at(self, pts: np.ndarray, sx: float) -> np.ndarray | None:
         d = self._prev_depth
@@ -579,7 +592,7 @@ class LKViBeDetector:
                     log_.points2d(f"{base}/tracks/{name}", gm.p1[sel], colors=colour, radii=1.0)
                     strips = np.stack([gm.p0[sel], gm.p1[sel]], axis=1)
                     log_.lines2d(f"{base}/tracks/{name}_flow", strips, colors=colour, radii=0.5)
-        if last.get("prev_img") is not None and gm is not None and gm.ok:
+        if last.get("prev_img") is not None and gm is not None and gm.ok and gm.homography() is not None:
             prev = last["prev_img"]
             h, w = prev.shape[:2]
             log_.image(f"{base}/prev_compensated", partial(cv2.warpPerspective, prev, gm.H, (w, h)))  # warped where it is encoded

@@ -17,6 +17,7 @@ Helpers at the end move images and masks with a homography.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -42,10 +43,23 @@ class GlobalMotion:
     median_flow: float = 0.0  # median displacement of the inlier tracks (px)
     corners: int = 0  # corners detected in the previous frame
     rigid: tuple[np.ndarray, np.ndarray] | None = None  # (R, t): previous -> current camera, when depth allowed a PnP fit
+    fit: Callable[[], np.ndarray | None] | None = field(default=None, repr=False, compare=False)  # fits H (and residual) on first use, see homography()
 
     @property
     def ok(self) -> bool:
-        return self.H is not None
+        """The motion is known: a homography, or tracks to fit one to on first use."""
+        return self.H is not None or self.fit is not None
+
+    def homography(self) -> np.ndarray | None:
+        """``H``, fitted now (with ``residual``) where the motion was built with a ``fit``; None
+        when the fit fails. ``lk_vibe_rgbd`` grows its masks in depth and uses the homography
+        only for ViBe+ (its first frames) and the recording, so most frames skip the fit."""
+        if self.fit is not None:
+            fit, self.fit = self.fit, None
+            self.H = fit()
+            if self.H is not None:
+                self.residual = np.linalg.norm(apply_homography(self.H, self.p0) - self.p1, axis=1).astype(np.float32)
+        return self.H
 
     @property
     def inlier_ratio(self) -> float:
