@@ -16,6 +16,7 @@ Examples::
 
     python benchmarks/bench_guard.py
     python benchmarks/bench_guard.py --detectors lk_vibe,lk_vibe_rgbd --source ../shared/data/7scenes_000-099 --frames 100 --skip 0
+    python benchmarks/bench_guard.py --detectors lk_vibe_rgbd --source ../shared/data/7scenes_000-099 --frames 50 --stride 2 --skip 0
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--detectors", default="lk_vibe_rgbd,lk_vibe", help="detector sets, comma separated, '+' fuses (default lk_vibe_rgbd,lk_vibe)")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--skip", type=int, default=5, help="frames left out of the figures (start-up)")
+    ap.add_argument("--stride", type=int, default=1, help="take every N-th frame of the source (a camera N times as fast; default 1)")
     ap.add_argument("--size", default="640x480", help="synthetic frame size WxH (default 640x480)")
     a = ap.parse_args(argv)
 
@@ -58,10 +60,12 @@ def main(argv: list[str] | None = None) -> int:
 
     cv2.setNumThreads(1)
     w, _, h = a.size.partition("x")
-    cfg = RunConfig(source=a.source, synthetic={"width": int(w), "height": int(h)}, source_options={"frames": a.frames})
+    if a.stride < 1:
+        ap.error("--stride must be at least 1")
+    cfg = RunConfig(source=a.source, synthetic={"width": int(w), "height": int(h)}, source_options={"frames": a.frames * a.stride})
     reg = Registry(get_plugin_manager(cfg.plugins))
     src = open_source(a.source, reg, cfg)
-    frames = [src.frame(i) for i in range(min(a.frames, len(src)))]
+    frames = [src.frame(i) for i in range(0, min(a.frames * a.stride, len(src)), a.stride)]
     rows: list[list[str]] = []
     motion_line = None  # the mask-blind motion is the same for every detector set: reported once
     for dets in [d.split("+") for d in a.detectors.split(",") if d]:
@@ -97,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         if step_err and motion_line is None:
             motion_line = f"mask-blind motion against ground truth, translation error of the frame-to-frame step: median {statistics.median(step_err):.2f} mm, 90th percentile {_pct(step_err, 0.9):.2f} mm ({len(step_err)} steps)"
         print(f"# {'+'.join(dets)}: {len(parts['total'])} frames", file=sys.stderr, flush=True)
-    print(f"## {src.description}: CPU ms per frame on one thread, median / 90th percentile\n")
+    every = f", {len(frames)} of them {a.stride} frames apart" if a.stride > 1 else ""
+    print(f"## {src.description}{every}: CPU ms per frame on one thread, median / 90th percentile\n")
     print(markdown_table(rows, ["detectors", "size", "detect", "motion", "guard", "refine", "total", "masked px / frame", "frames masked"]))
     if motion_line:
         print(f"\n{motion_line}")
