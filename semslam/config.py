@@ -156,6 +156,10 @@ class GuardOptions(_Model):
     baseline_px: float = Field(1.5, gt=0)  # ... within this reprojection error (processing px) ...
     baseline_drift_m: float = Field(0.0, ge=0)  # ... plus the shift this much drift of the chained motion per frame gives a point at its depth (0: off, as measured)
     aperture: bool = False  # both tests call a track off the camera motion only by its error along what its LK window pins down (along a stripe or blurred edge, the aperture problem, in the ratio of the window's gradients); off along a stripe alone it is unknown; the motion is the same either way (off, as measured: fewer false alarms on static clutter, slow and camouflaged movers lost)
+    noise_ref_px: float = Field(
+        0.0, ge=0
+    )  # both tests' tolerances grow with the fit's measured noise (the median reprojection error of its inliers, median over noise_frames) beyond this (processing px; 0.13: 7-Scenes 000-099's level at 0.3° a frame, where they were chosen), and so does lk_vibe_rgbd's window for surfaces that left (left_window_noise): a track off the motion by the plain ones only is unknown; the motion is the same either way (0: off, as measured: far fewer false alarms at a faster camera on the tuning set, the evaluation kinds' mask F1 level, slow movers there lost)
+    noise_frames: int = Field(5, ge=1)  # ... over this many frames
     min_inliers: int = Field(12, ge=4)  # fewer supporting tracks: the motion is unknown, the mask goes unchecked by tracks
     step_abs_m: float = Field(0.03, ge=0)  # segments break at depth steps above abs + rel * depth
     step_rel: float = Field(0.03, ge=0)

@@ -54,6 +54,8 @@ class MotionOptions:
     depth_max: float = 8.0
     history_cap: int = 10  # a track's static history counts for at most this many frames in the vote
     aperture: bool = False  # a track is shown off the camera motion only by its error along what its LK window pins down (a stripe or a blurred edge weighs the error along it by the window's weaker gradient); off along a stripe alone, its verdict is unknown (0); the motion and the tracks' history are the same either way
+    noise_ref_px: float = 0.0  # the verdicts' tolerances (inlier_px, baseline_px) grow with the fit's measured noise beyond this (processing px): a track off the motion only by the plain ones is shown unknown (0); the motion and the tracks' history are the same either way (0: off)
+    noise_frames: int = 5  # ... the noise: the median over this many frames of each fit's median reprojection error on its inliers
     seed: int = 0
 
 
@@ -82,6 +84,7 @@ class CameraMotion:
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # each track's id, kept while it lives (the guard's look-ahead follows tracks by it)
     new_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # tracks started on this frame (followed from the next one on) ...
     new_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ... and their ids
+    noise_scale: float = 1.0  # the factor of this frame's verdict tolerances (MotionOptions.noise_ref_px; 1: the plain ones); a detector may widen its own tolerances by it
     image: np.ndarray | None = field(default=None, repr=False)  # the frame's colour at the processing size (INTER_AREA, read-only): a detector at that size needs no resize of its own
 
     @property
@@ -265,6 +268,7 @@ class MotionTracker:
         self._hist = np.zeros((0, max(1, self.opt.baseline), 2), np.float32)  # [:, k]: the track k + 1 frames back (nan: not tracked then)
         self._ids = np.zeros(0, np.int64)
         self._past: list[tuple[np.ndarray | None, np.ndarray]] = []  # [k]: (depth, pose) k + 1 frames back
+        self._noise: list[float] = []  # the latest fits' median reprojection errors on their inliers, newest first (noise_ref_px)
         self._velocity = np.eye(4)
         self.pose = None if pose is None else np.array(pose, float)
         self.size = None
@@ -295,6 +299,7 @@ class MotionTracker:
         T = self._velocity.copy()
         ok = False
         state = np.zeros(0, np.int8)
+        noise_scale = 1.0
         if self._grey is not None and n0:
             # the error output is the cheap minimum eigenvalue (unused): the tracks are the same, and _lk_status gives the status the default error would
             lk = {"winSize": (o.win_size, o.win_size), "maxLevel": o.max_level, "flags": cv2.OPTFLOW_LK_GET_MIN_EIGENVALS}
@@ -309,21 +314,32 @@ class MotionTracker:
             if dsmall is not None and self._depth is not None and len(uv) >= o.min_inliers:
                 T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved, grey if o.aperture else None)
             along = info.pop("along", np.zeros(len(uv), bool))
+            noisy = info.pop("noisy", None)  # off the frame-to-frame motion by the plain tolerance only
+            noise_scale = info.get("noise_scale", 1.0)
             if ok and o.baseline > 1:
                 far = self._baseline_outliers(uv, hist, dsmall, self.pose @ T)
                 c = np.flatnonzero(far & (state == 1)) if o.aperture else ()
                 if len(c):  # the aperture form, for the tracks the plain test takes off the motion
                     along[c[~self._baseline_outliers(uv[c], hist[c], dsmall, self.pose @ T, aperture_weights(grey, uv[c], o.win_size))]] = True
+                if noisy is not None:  # the noise's tolerance over the baseline too: off by the plain one only is noise there
+                    c = np.flatnonzero(far | noisy)
+                    far_noisy = np.zeros(len(uv), bool)
+                    far_noisy[c] = self._baseline_outliers(uv[c], hist[c], dsmall, self.pose @ T, None, noise_scale)
+                    noisy = (noisy | (far & (state == 1))) & ~far_noisy
                 info["baseline_outliers"] = int((far & (state == 1)).sum())
                 state[far & (state == 1)] = -1
             age = np.where(state == 1, age + 1, np.where(state == -1, 0, age))
             moved = np.where(state == -1, 0, moved + 1)
             # the tracks' history (their votes in the next fits) keeps the plain verdict, so the motion
-            # is the same with the aperture form or without; the verdict shown is unknown for a track
-            # off the motion only along its stripe
+            # is the same with the aperture form or the noise's tolerances or without; the verdict shown
+            # is unknown for a track off the motion only along its stripe, or only by the plain tolerances
             if along.any():
                 info["along_stripe"] = int(along.sum())
                 state = np.where(along, np.int8(0), state)
+            if noisy is not None:
+                noisy &= state == -1
+                info["noise_unknown"] = int(noisy.sum())
+                state = np.where(noisy, np.int8(0), state)
         else:
             uv = np.zeros((0, 2), np.float32)
             uv_prev = uv
@@ -342,6 +358,7 @@ class MotionTracker:
         motion = CameraMotion(
             index, ok, T, self.pose.copy(), uv.astype(np.float32), uv_prev.astype(np.float32), state, age.astype(np.int32), moved.astype(np.int32), int((state == 1).sum()), o.scale, info, ids
         )
+        motion.noise_scale = noise_scale if ok else 1.0
         # top up the tracks for the next frame, away from the live ones
         self._uv, self._age, self._moved, self._hist, self._ids = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist, ids)
         motion.new_uv, motion.new_ids = self._uv[len(uv) :].copy(), self._ids[len(uv) :].copy()
@@ -405,16 +422,33 @@ class MotionTracker:
         n_in = int((mask & both).sum())
         if n_in < o.min_inliers:
             return self._velocity.copy(), state, False, {"reason": "no consensus", "inliers": n_in}
+        noise_scale = self._noise_scale(T, X0, uv1, mask & ok0) if o.noise_ref_px > 0 else 1.0
         tested = ok0  # a track with past depth is judged by reprojection (and 3D where the current depth is known)
         state[tested & mask] = 1
         state[tested & ~mask] = -1
         info = {"with_depth": int(len(idx)), "inliers": int(mask.sum())}
+        if noise_scale > 1.0:  # off by the plain tolerance, on by the noise's
+            info["noise_scale"] = noise_scale
+            info["noisy"] = tested & ~mask & self._inliers_batch(T[None], X0, X1, ok0, ok1, uv1, o.inlier_drift_m, None, noise_scale)[0]
         c = np.flatnonzero(tested & ~mask) if grey is not None else ()
         if len(c):  # off along a stripe alone: on the motion by what its texture pins down
             along = np.zeros(len(uv0), bool)
             along[c[self._inliers_batch(T[None], X0[c], X1[c], ok0[c], ok1[c], uv1[c], o.inlier_drift_m, aperture_weights(grey, uv1[c], o.win_size))[0]]] = True
             info["along"] = along
         return T, state, True, info
+
+    def _noise_scale(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray, inliers: np.ndarray) -> float:
+        """The factor of the verdicts' tolerances for this frame (``noise_ref_px``): the median
+        reprojection error of the fit's inliers, its median over the last ``noise_frames`` fits,
+        over ``noise_ref_px``, and never below 1. The error grows with the camera's speed on a
+        sensor whose colour and depth do not quite agree (7-Scenes at 0.6° a frame: about twice
+        its error at 0.3°), not on one whose do (the synthetic rooms): tolerances chosen at one
+        speed would take the whole clutter of a room off the motion at another."""
+        if inliers.sum() >= 6:
+            self._noise = [_median(self._reprojection_error(T, X0[inliers], uv1[inliers])), *self._noise][: max(1, self.opt.noise_frames)]
+        if not self._noise:
+            return 1.0
+        return max(1.0, float(np.median(self._noise)) / self.opt.noise_ref_px)
 
     def _reprojection_error(self, T: np.ndarray, X0: np.ndarray, uv1: np.ndarray) -> np.ndarray:
         """Each previous point's distance (processing px) from its track under T_prev_cur ``T``."""
@@ -439,11 +473,11 @@ class MotionTracker:
             return T
         return np.linalg.inv(out)
 
-    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1, drift: float = 0.0, aperture: np.ndarray | None = None):
+    def _inliers_batch(self, Ts, X0, X1, ok0, ok1, uv1, drift: float = 0.0, aperture: np.ndarray | None = None, scale: float = 1.0):
         """(B, N) bool: tracks consistent with each hypothesis T_prev_cur (``drift``: the
         tolerance grows by the shift that this error of the motion's translation gives a point
         at its depth; ``aperture``: the tracks' error forms, :func:`aperture_weights`, else the
-        plain distance)."""
+        plain distance; ``scale``: the reprojection tolerance times this)."""
         o, K = self.opt, self.K
         # previous points in the current camera: R^T (X0 - t), as one batched product. X0 - t (float64, rounded to float32) is written
         # coordinate-major, from coordinate-major copies, through a transposed view: broadcasting over a trailing axis of 3 would run
@@ -453,7 +487,7 @@ class MotionTracker:
         Xp = np.matmul(D, Ts[:, :3, :3].astype(np.float32))
         u, v, front = project(Xp, K)
         e2 = _error2(u - uv1[:, 0], v - uv1[:, 1], aperture)
-        tol_px = _depth_tolerance(o.inlier_px, K, drift, Xp[..., 2])
+        tol_px = _depth_tolerance(o.inlier_px * scale, K, drift, Xp[..., 2])
         good = (e2 < tol_px**2) & front & ok0
         # the squared 3D distance, summed x + y + z in this order (as numpy's sum over the trailing axis of 3 adds them)
         X1f = X1.astype(np.float32)
@@ -488,10 +522,10 @@ class MotionTracker:
             np.concatenate([ids, new_ids]),
         )
 
-    def _baseline_outliers(self, uv, hist, depth, pose, aperture=None):
+    def _baseline_outliers(self, uv, hist, depth, pose, aperture=None, scale=1.0):
         """Tracks that the camera motion since their oldest kept position (up to ``baseline``
         frames back, with that frame's depth) does not explain (``aperture``: their error forms,
-        :func:`aperture_weights`)."""
+        :func:`aperture_weights`; ``scale``: the reprojection tolerance times this)."""
         o, K = self.opt, self.K
         out = np.zeros(len(uv), bool)
         if not len(uv) or not self._past:
@@ -513,6 +547,6 @@ class MotionTracker:
             u, v, front = project(Y, K)
             good = ok & front
             e2 = _error2(u - uv[sel, 0], v - uv[sel, 1], None if aperture is None else aperture[sel])
-            tol = _depth_tolerance(o.baseline_px, K, o.baseline_drift_m * (k + 1), Y[:, 2])
+            tol = _depth_tolerance(o.baseline_px * scale, K, o.baseline_drift_m * (k + 1), Y[:, 2])
             out[sel[good & (e2 > tol**2)]] = True
         return out

@@ -782,6 +782,7 @@ def _log_guard(ctx: FrameContext, decision) -> None:
     if ctx.motion is not None:
         ctx.metrics["guard/motion_ok"] = int(ctx.motion.ok)
         ctx.metrics["guard/motion_inliers"] = int(ctx.motion.inliers)
+        ctx.metrics["guard/noise_scale"] = float(ctx.motion.noise_scale)
     lg = ctx.log
     if lg.wants(GUARD_MASKS):
         if decision.released is not None:

@@ -237,6 +237,70 @@ def test_a_track_that_slid_along_its_stripe_is_not_taken_off_the_camera_motion()
             assert (on != off).all()  # the frame-to-frame verdict the same way
 
 
+def test_the_noise_tolerance_changes_only_the_verdicts_shown_never_the_motion():
+    """The motion, the tracks' ages and their history are the same whatever ``noise_ref_px``; a
+    verdict the noise's tolerance changes goes from off the camera motion (-1) to unknown (0)."""
+    frames = sequence(12)
+    runs = []
+    for ref in (0.01, 0.0):  # 0.01 px: half this scene's noise (about 0.02 px), the tolerances doubled
+        tr = MotionTracker(MotionOptions(noise_ref_px=ref))
+        runs.append([tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose) for f in frames])
+    changed = 0
+    for a, b in zip(*runs):
+        assert np.array_equal(a.pose, b.pose) and np.array_equal(a.static_age, b.static_age) and np.array_equal(a.moved_recently, b.moved_recently)
+        assert np.all((a.state == b.state) | ((b.state == -1) & (a.state == 0)))
+        assert b.noise_scale == 1.0 and (a.noise_scale > 1.0) == a.ok
+        changed += int(((b.state == -1) & (a.state == 0)).sum())
+        assert a.info.get("noise_unknown", 0) == int(((b.state == -1) & (a.state == 0)).sum())
+    assert changed > 0
+    # the sliding panel's tracks stay off the motion over the baseline (5 frames), beyond the doubled tolerance
+    assert all((a.state == -1).sum() >= 30 for a in runs[0][3:])
+
+
+def _real_frames(folder, stride: int, n: int):
+    from semslam.pipeline import open_source
+    from semslam.registry import Registry, get_plugin_manager
+
+    cfg = RunConfig(source=str(folder))
+    src = open_source(str(folder), Registry(get_plugin_manager(cfg.plugins)), cfg)
+    return [src.frame(i) for i in range(0, min(len(src), n * stride), stride)]
+
+
+def test_the_noise_scale_follows_the_sensor_and_the_camera_speed(seven_scenes):
+    """The fit's noise, over ``noise_ref_px``: 1 in a synthetic room (colour and depth agree), above
+    1 on 7-Scenes, whose colour and depth do not quite agree, and higher at every second frame (the
+    camera twice as fast) than at every frame."""
+
+    def scales(frames):
+        tr = MotionTracker(MotionOptions(noise_ref_px=0.13))
+        return np.array([tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose).noise_scale for f in frames])
+
+    assert (scales(sequence(12, panel_step=0.0)) == 1.0).all()
+    slow, fast = scales(_real_frames(seven_scenes, 1, 100)), scales(_real_frames(seven_scenes, 2, 50))
+    assert fast.mean() > slow.mean() * 1.1 and fast.max() > 1.5, (slow.mean(), fast.mean())
+    assert (slow[:20] < 1.3).all()  # the first frames, at 0.3° a frame and less: about the level the tolerances were chosen at
+
+
+def test_a_faster_camera_on_a_static_room_raises_few_false_alarms(seven_scenes):
+    """Every second 7-Scenes frame (the camera at about 0.6° a frame, a static room): the default
+    detector and the guard mask a fraction of what they mask with the plain tolerances (the
+    tracks' and the depth-change window's), which take the room's clutter for movers."""
+    from semslam.registry import Registry, get_plugin_manager
+
+    frames = _real_frames(seven_scenes, 2, 40)
+    masked = {}
+    for ref in (0.13, 0.0):
+        cfg = RunConfig(source=str(seven_scenes), guard={"noise_ref_px": ref})
+        det = Registry(get_plugin_manager(cfg.plugins)).create("detector", "lk_vibe_rgbd", cfg.component_options("lk_vibe_rgbd"))
+        guard = MaskGuard(cfg.guard)
+        px = []
+        for f in frames:
+            m = guard.observe(f, f.gt_pose)
+            px.append(int(guard.check(f, det.detect(f.rgb, f.depth, f.intrinsics, m), m).mask.sum()))
+        masked[ref] = np.mean(px[5:])
+    assert masked[0.13] < 0.4 * masked[0.0], masked
+
+
 # -- the guard ----------------------------------------------------------------------------------
 
 
