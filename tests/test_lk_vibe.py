@@ -694,6 +694,27 @@ def test_rgbd_at_the_motions_size_takes_its_resized_frame():
         assert shared.last["img"] is small and resized.last["img"] is not small
 
 
+def test_rgbd_widens_its_left_window_with_the_motions_noise():
+    """The shared motion's noise scale (CameraMotion.noise_scale) widens the depth window of the
+    test for surfaces that left to the nearest odd size (5 -> 11 at 2.0, 7 at 1.3), never below
+    ``change_window``; the test for depth that moved in keeps ``change_window``; without
+    ``left_window_noise`` both keep it."""
+    from semslam.motion import MotionOptions, MotionTracker
+
+    d = LKViBeRGBDDetector({"process_scale": 0.5})
+    assert [d._noise_window(s) for s in (0.5, 1.0, 1.3, 2.0)] == [5, 5, 7, 11]
+    frames = _parallax_frames(n=8)
+    for widen in (True, False):
+        tracker = MotionTracker(MotionOptions(scale=0.5))
+        det = LKViBeRGBDDetector({"process_scale": 0.5, "left_window_noise": widen})
+        for i, (img, depth, _, intr) in enumerate(frames):
+            m = tracker.track(i, img, depth, intr, np.eye(4))
+            m.noise_scale = 2.0
+            det.detect(img, depth, intr, m)
+        assert det._left_window == (11 if widen else 5)
+        assert {w for _, _, w in det._zmins} == ({5, 11} if widen else {5})
+
+
 def _exit_frames(n: int = 14):
     """A camera translating sideways over a textured wall at 4 m; a 40 px square at 2 m slides
     out of the view at the right border (cut by it from the first frame): its leading edge is

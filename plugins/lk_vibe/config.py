@@ -116,6 +116,7 @@ class LKViBeRGBDConfig(LKViBeConfig):
 
     use_depth: bool = True
     shared_motion: bool = True  # take the tracks and the rigid camera motion from the pipeline's mask-blind motion (semslam.motion, ctx.motion) when it has one, instead of tracking the frame a second time; its own LK + PnP otherwise
+    left_window_noise: bool = True  # with the shared motion: the depth window of the test for surfaces that left (grow_left) grows with its noise scale (CameraMotion.noise_scale, guard.noise_ref_px), to the nearest odd size: a sensor whose colour and depth disagree more on a faster camera shows more static depth edges as left; the test for depth that moved in keeps change_window (widened too, it lost the slow movers of the tuning set's box_pause)
 
 
 class PlainViBeConfig(_Model):

@@ -90,7 +90,8 @@ class LKViBeDetector:
         self._history: list[tuple[np.ndarray, np.ndarray | None, np.ndarray]] = []  # (past image, past depth, past -> current camera)
         self._prev_depth_small: np.ndarray | None = None  # the previous depth at the processing resolution
         self._uncut: tuple[np.ndarray, np.ndarray, int, np.ndarray] | None = None  # the latest uncut depth labelling (z, m, n, labels), see _labelled
-        self._zmins: list[tuple[np.ndarray, np.ndarray]] = []  # the latest depths' window minima (z, zmin), see _window_min
+        self._zmins: list[tuple[np.ndarray, np.ndarray, int]] = []  # the latest depths' window minima (z, zmin, window), see _window_min
+        self._left_window = self.cfg.change_window  # this frame's window for the left test (see _noise_window)
         self._size: tuple[int, int] | None = None
         self._vibe_live = True  # the ViBe+ model followed the frames up to the previous one
         self.frames = 0
@@ -122,7 +123,8 @@ class LKViBeDetector:
             depth = None  # Algorithm 1: colour alone
         size = _processing_size(rgb.shape[:2], cfg.process_scale)
         sx = size[0] / rgb.shape[1]
-        shared = getattr(motion, "image", None) if getattr(cfg, "shared_motion", False) else None
+        sharing = getattr(cfg, "shared_motion", False) and motion is not None
+        shared = getattr(motion, "image", None) if sharing else None
         img = (
             shared if shared is not None and shared.shape[1::-1] == size and shared.shape[2:] == rgb.shape[2:] else _downscale(rgb, size)
         )  # the motion's own resize (the same pixels) where it worked at this size
@@ -141,6 +143,7 @@ class LKViBeDetector:
         # 1. global motion previous -> current, chained into A (model -> current)
         K = intrinsics.scaled(*size).K if intrinsics is not None and depth is not None else None
         gm = self._shared(motion, sx) if K is not None else None
+        self._left_window = self._noise_window(getattr(motion, "noise_scale", 1.0) if gm is not None and sharing and getattr(cfg, "left_window_noise", False) else 1.0)
         if gm is None:
             if self._prev_corners is None:
                 self._prev_corners = self.motion.corners(self._prev_grey)
@@ -418,7 +421,7 @@ class LKViBeDetector:
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         cur = np.ascontiguousarray(z, np.float32)
-        gone, _, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T), confirm=False)  # the past frame's points "moved in" against this frame: left
+        gone, _, _ = self._depth_change(past_z, cur, K, np.linalg.inv(T), confirm=False, window=self._left_window)  # the past frame's points "moved in" against this frame: left
         seeds = np.zeros(z.shape, bool)
         if not gone.any():
             return seeds
@@ -448,7 +451,15 @@ class LKViBeDetector:
         return seeds
 
     def _depth_change(
-        self, z: np.ndarray, past_z: np.ndarray, K: np.ndarray, T: np.ndarray, img: np.ndarray | None = None, past_img: np.ndarray | None = None, confirm: bool = True
+        self,
+        z: np.ndarray,
+        past_z: np.ndarray,
+        K: np.ndarray,
+        T: np.ndarray,
+        img: np.ndarray | None = None,
+        past_img: np.ndarray | None = None,
+        confirm: bool = True,
+        window: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Per pixel, compare the current depth with a past frame through the rigid camera motion.
 
@@ -467,12 +478,13 @@ class LKViBeDetector:
           where it sees the point (L1 over RGB below ``veto_diff``), in the same pass.
 
         :param confirm: compute ``confirmed`` (else it is None).
+        :param window: the window instead of ``change_window``.
         :return: the bool masks ``(moved_in, confirmed, same)``; ``same`` is None without images.
         """
         cfg = self.cfg
         R, t = T[:3, :3], T[:3, 3]
         past = np.ascontiguousarray(past_z, np.float32)
-        zmin = self._window_min(past)
+        zmin = self._window_min(past, window or cfg.change_window)
         colour = img is not None and past_img is not None
         unwanted, none = np.zeros((0, 0), bool), np.zeros((0, 0, 3), np.uint8)  # (0, 0): an output not computed; no colour test
         moved_in = np.empty(z.shape, bool)
@@ -498,20 +510,29 @@ class LKViBeDetector:
         )
         return moved_in, (confirmed if confirm else None), (same if colour else None)
 
-    def _window_min(self, z: np.ndarray) -> np.ndarray:
-        """The minimum of the depth ``z`` over the ``change_window``, 1e4 where no depth is
+    def _window_min(self, z: np.ndarray, win: int) -> np.ndarray:
+        """The minimum of the depth ``z`` over a ``win`` x ``win`` window, 1e4 where no depth is
         known (see :meth:`_depth_change`). A frame's is computed for the left test
         (:meth:`_left_edges`, the frame as the current one) and used again ``veto_gap`` frames
-        later (the frame as the past one), so those of the latest frames' depths are kept."""
-        for zj, mj in self._zmins:
-            if zj is z:  # the same array (held here: no other can take its id)
+        later (the frame as the past one) where both take the same window, so those of the
+        latest frames' depths are kept."""
+        for zj, mj, wj in self._zmins:
+            if zj is z and wj == win:  # the same array (held here: no other can take its id), the same window
                 return mj
         far = np.empty(z.shape, np.float32)
         kernels.unknown_far(z, 1e4, far)  # no past depth: no minimum
-        zmin = cv2.erode(far, cv2.getStructuringElement(cv2.MORPH_RECT, (self.cfg.change_window, self.cfg.change_window)), dst=far)  # in place: no fresh pages
-        self._zmins.append((z, zmin))
+        zmin = cv2.erode(far, cv2.getStructuringElement(cv2.MORPH_RECT, (win, win)), dst=far)  # in place: no fresh pages
+        self._zmins.append((z, zmin, win))
         del self._zmins[: max(0, len(self._zmins) - self.cfg.veto_gap - 1)]
         return zmin
+
+    def _noise_window(self, noise_scale: float) -> int:
+        """The left test's depth window for this frame: ``change_window``, grown with the shared
+        motion's noise scale (:attr:`semslam.motion.CameraMotion.noise_scale`) to the nearest odd size."""
+        w = self.cfg.change_window
+        if noise_scale <= 1.0:
+            return w
+        return max(w, int(round(w * noise_scale)) | 1)
 
     def _shared(self, motion: Any, sx: float) -> GlobalMotion | None:
         """The global motion from the pipeline's mask-blind motion (``shared_motion``): its
