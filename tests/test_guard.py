@@ -277,7 +277,7 @@ def test_the_noise_scale_follows_the_sensor_and_the_camera_speed(seven_scenes):
 
     assert (scales(sequence(12, panel_step=0.0)) == 1.0).all()
     slow, fast = scales(_real_frames(seven_scenes, 1, 100)), scales(_real_frames(seven_scenes, 2, 50))
-    assert fast.mean() > slow.mean() * 1.1 and fast.max() > 1.5, (slow.mean(), fast.mean())
+    assert np.median(fast) > 1.2 * np.median(slow) and fast.max() > 1.5, (np.median(slow), np.median(fast))
     assert (slow[:20] < 1.3).all()  # the first frames, at 0.3° a frame and less: about the level the tolerances were chosen at
 
 
