@@ -299,7 +299,6 @@ class MotionTracker:
         T = self._velocity.copy()
         ok = False
         state = np.zeros(0, np.int8)
-        noise_scale = 1.0
         if self._grey is not None and n0:
             # the error output is the cheap minimum eigenvalue (unused): the tracks are the same, and _lk_status gives the status the default error would
             lk = {"winSize": (o.win_size, o.win_size), "maxLevel": o.max_level, "flags": cv2.OPTFLOW_LK_GET_MIN_EIGENVALS}
@@ -315,7 +314,6 @@ class MotionTracker:
                 T, state, ok, info = self._fit(uv_prev, uv, self._depth, dsmall, age, moved, grey if o.aperture else None)
             along = info.pop("along", np.zeros(len(uv), bool))
             noisy = info.pop("noisy", None)  # off the frame-to-frame motion by the plain tolerance only
-            noise_scale = info.get("noise_scale", 1.0)
             if ok and o.baseline > 1:
                 far = self._baseline_outliers(uv, hist, dsmall, self.pose @ T)
                 c = np.flatnonzero(far & (state == 1)) if o.aperture else ()
@@ -324,7 +322,7 @@ class MotionTracker:
                 if noisy is not None:  # the noise's tolerance over the baseline too: off by the plain one only is noise there
                     c = np.flatnonzero(far | noisy)
                     far_noisy = np.zeros(len(uv), bool)
-                    far_noisy[c] = self._baseline_outliers(uv[c], hist[c], dsmall, self.pose @ T, None, noise_scale)
+                    far_noisy[c] = self._baseline_outliers(uv[c], hist[c], dsmall, self.pose @ T, None, info["noise_scale"])
                     noisy = (noisy | (far & (state == 1))) & ~far_noisy
                 info["baseline_outliers"] = int((far & (state == 1)).sum())
                 state[far & (state == 1)] = -1
@@ -358,7 +356,7 @@ class MotionTracker:
         motion = CameraMotion(
             index, ok, T, self.pose.copy(), uv.astype(np.float32), uv_prev.astype(np.float32), state, age.astype(np.int32), moved.astype(np.int32), int((state == 1).sum()), o.scale, info, ids
         )
-        motion.noise_scale = noise_scale if ok else 1.0
+        motion.noise_scale = info.get("noise_scale", 1.0)  # set by a fit that found the motion, with the noisy tracks
         # top up the tracks for the next frame, away from the live ones
         self._uv, self._age, self._moved, self._hist, self._ids = self._top_up(grey, uv.astype(np.float32), age.astype(np.int32), moved.astype(np.int32), hist, ids)
         motion.new_uv, motion.new_ids = self._uv[len(uv) :].copy(), self._ids[len(uv) :].copy()

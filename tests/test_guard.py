@@ -276,7 +276,8 @@ def test_the_noise_scale_follows_the_sensor_and_the_camera_speed(seven_scenes):
         return np.array([tr.track(f.index, f.rgb, f.depth, f.intrinsics, f.gt_pose).noise_scale for f in frames])
 
     assert (scales(sequence(12, panel_step=0.0)) == 1.0).all()
-    slow, fast = scales(_real_frames(seven_scenes, 1, 100)), scales(_real_frames(seven_scenes, 2, 50))
+    frames = _real_frames(seven_scenes, 1, 100)
+    slow, fast = scales(frames), scales(frames[::2])
     assert np.median(fast) > 1.2 * np.median(slow) and fast.max() > 1.5, (np.median(slow), np.median(fast))
     assert (slow[:20] < 1.3).all()  # the first frames, at 0.3° a frame and less: about the level the tolerances were chosen at
 
@@ -284,7 +285,8 @@ def test_the_noise_scale_follows_the_sensor_and_the_camera_speed(seven_scenes):
 def test_a_faster_camera_on_a_static_room_raises_few_false_alarms(seven_scenes):
     """Every second 7-Scenes frame (the camera at about 0.6° a frame, a static room): the default
     detector and the guard mask a fraction of what they mask with the plain tolerances (the
-    tracks' and the depth-change window's), which take the room's clutter for movers."""
+    tracks' and the depth window of lk_vibe_rgbd's test for surfaces that left), which take the
+    room's clutter for movers."""
     from semslam.registry import Registry, get_plugin_manager
 
     frames = _real_frames(seven_scenes, 2, 40)

@@ -143,7 +143,7 @@ class LKViBeDetector:
         # 1. global motion previous -> current, chained into A (model -> current)
         K = intrinsics.scaled(*size).K if intrinsics is not None and depth is not None else None
         gm = self._shared(motion, sx) if K is not None else None
-        self._left_window = self._noise_window(getattr(motion, "noise_scale", 1.0) if gm is not None and sharing and getattr(cfg, "left_window_noise", False) else 1.0)
+        self._left_window = self._noise_window(getattr(motion, "noise_scale", 1.0) if gm is not None and getattr(cfg, "left_window_noise", False) else 1.0)  # gm: the shared motion's
         if gm is None:
             if self._prev_corners is None:
                 self._prev_corners = self.motion.corners(self._prev_grey)
